@@ -1,0 +1,1 @@
+"""Benchmarks: runtime/param table, query scaling, retrieval. Never run by pytest."""

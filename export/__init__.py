@@ -1,0 +1,1 @@
+"""Export of trained checkpoints to ONNX for the pnpgap_infer runtime."""

@@ -1,0 +1,1 @@
+"""Training side of pnpgap (torch): models, losses, datasets, trainer, evaluation."""
