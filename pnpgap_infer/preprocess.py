@@ -31,7 +31,9 @@ def clean_points(points: npt.ArrayLike, *, source: str = "scan") -> npt.NDArray[
     """
     array = np.asarray(points)
     if array.dtype.kind not in "fiu":
-        raise ScanFormatError(f"{source}: points must be a real numeric array, got dtype {array.dtype}")
+        raise ScanFormatError(
+            f"{source}: points must be a real numeric array, got dtype {array.dtype}"
+        )
     if array.ndim != 2 or array.shape[1] < 3:
         raise ScanFormatError(
             f"{source}: points must have shape (N, 3) or (N, 3+extra), got {array.shape}"
@@ -99,7 +101,9 @@ def preprocess_scan(
             f"{source}: {xyz.shape[0]} valid points after removing NaN/inf and range cropping "
             f"({config.min_range_m}..{config.max_range_m} m); at least {config.min_points} needed"
         )
-    chosen = xyz[resample_indices(xyz.shape[0], config.num_points, config.seed if seed is None else seed)]
+    chosen = xyz[
+        resample_indices(xyz.shape[0], config.num_points, config.seed if seed is None else seed)
+    ]
     if config.center:
         chosen = chosen - chosen.mean(axis=0, dtype=np.float64).astype(np.float32)
     return np.ascontiguousarray(chosen, dtype=np.float32)

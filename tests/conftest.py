@@ -26,7 +26,12 @@ def synthetic_points() -> npt.NDArray[np.float32]:
     rng = np.random.default_rng(7)
     angles = rng.uniform(0, 2 * np.pi, 2000)
     radius = rng.uniform(2, 30, 2000)
-    ground = np.stack([radius * np.cos(angles), radius * np.sin(angles), -0.7 + 0.02 * rng.standard_normal(2000)], 1)
+    ground = np.stack(
+        [radius * np.cos(angles), radius * np.sin(angles), -0.7 + 0.02 * rng.standard_normal(2000)],
+        1,
+    )
     wall_x = rng.uniform(-20, 20, 2000)
-    walls = np.stack([wall_x, np.where(rng.random(2000) < 0.5, -3.0, 3.0), rng.uniform(-0.7, 2.0, 2000)], 1)
+    walls = np.stack(
+        [wall_x, np.where(rng.random(2000) < 0.5, -3.0, 3.0), rng.uniform(-0.7, 2.0, 2000)], 1
+    )
     return np.concatenate([ground, walls]).astype(np.float32)

@@ -52,7 +52,9 @@ def test_extra_columns_dropped_and_nonfinite_removed() -> None:
 
 def test_range_crop_and_centre() -> None:
     points = np.array([[0.1, 0, 0], [5, 0, 0], [0, 5, 0], [50, 0, 0]] * 10, dtype=np.float32)
-    config = PreprocessConfig(num_points=20, min_points=5, min_range_m=1.0, max_range_m=10.0, center=True)
+    config = PreprocessConfig(
+        num_points=20, min_points=5, min_range_m=1.0, max_range_m=10.0, center=True
+    )
     out = preprocess_scan(points, config)
     assert np.abs(out.mean(axis=0)).max() < 1e-5
     assert np.linalg.norm(out + np.array([2.5, 2.5, 0], np.float32), axis=1).max() <= 5.0 + 1e-4

@@ -64,7 +64,9 @@ class PGAPNet(nn.Module):
     ) -> None:
         super().__init__()
         if local_dim < 1 or descriptor_dim < 1:
-            raise ValueError(f"local_dim and descriptor_dim must be >= 1, got {local_dim}, {descriptor_dim}")
+            raise ValueError(
+                f"local_dim and descriptor_dim must be >= 1, got {local_dim}, {descriptor_dim}"
+            )
         if gram_divisor is not None and gram_divisor <= 0:
             raise ValueError(f"gram_divisor must be > 0 or None, got {gram_divisor}")
         self.local_dim = local_dim

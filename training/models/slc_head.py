@@ -18,7 +18,9 @@ __all__ = ["SLCHead"]
 class SLCHead(nn.Module):
     """descriptors (B, d) -> log-probabilities over L segment classes (B, L)."""
 
-    def __init__(self, num_segments: int, descriptor_dim: int = 256, hidden: tuple[int, int] = (256, 64)) -> None:
+    def __init__(
+        self, num_segments: int, descriptor_dim: int = 256, hidden: tuple[int, int] = (256, 64)
+    ) -> None:
         super().__init__()
         if num_segments < 1:
             raise ValueError(f"num_segments must be >= 1, got {num_segments}")
