@@ -13,6 +13,7 @@ from typing import Any
 import typer
 from rich.console import Console
 from rich.markup import escape
+from typer._click.core import Context as ClickContext
 from typer.core import TyperGroup
 
 from ..errors import PnpgapError
@@ -25,7 +26,7 @@ err_console = Console(stderr=True)
 class _OneLineErrors(TyperGroup):
     """Turns library errors raised by any (sub)command into one clear line and exit code 1."""
 
-    def invoke(self, ctx: typer.Context) -> Any:
+    def invoke(self, ctx: ClickContext) -> Any:
         try:
             return super().invoke(ctx)
         except (PnpgapError, ImportError, OSError) as err:

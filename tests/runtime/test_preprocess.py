@@ -71,7 +71,7 @@ def test_range_crop_and_centre() -> None:
     ],
 )
 def test_bad_scans_raise_with_source(bad: np.ndarray, error: type[Exception]) -> None:
-    with pytest.raises(error, match="scan_42.bin"):
+    with pytest.raises(error, match=r"scan_42\.bin"):
         preprocess_scan(bad, PreprocessConfig(num_points=10, min_points=10), source="scan_42.bin")
 
 

@@ -10,6 +10,7 @@ The pointwise MLP is written as ``nn.Linear`` over (B*N, C) instead of ``Conv1d(
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -30,7 +31,7 @@ class PointwiseMLP(nn.Module):
     def __init__(self, widths: Sequence[int]) -> None:
         super().__init__()
         layers: list[nn.Module] = []
-        for width_in, width_out in zip(widths[:-1], widths[1:], strict=True):
+        for width_in, width_out in itertools.pairwise(widths):
             layers += [
                 nn.Linear(width_in, width_out),
                 nn.BatchNorm1d(width_out, eps=BN_EPS, momentum=BN_MOMENTUM),
