@@ -16,7 +16,9 @@ from .errors import (
     ProviderError,
     ScanFormatError,
 )
+from .index import Match
 from .preprocess import preprocess_batch, preprocess_scan
+from .recognizer import PlaceRecognizer
 
 __version__ = "0.1.0"
 
@@ -28,8 +30,10 @@ __all__ = [
     "DatasetError",
     "EmptyScanError",
     "IndexMismatchError",
+    "Match",
     "ModelContractError",
     "ModelFileError",
+    "PlaceRecognizer",
     "PnpgapError",
     "PreprocessConfig",
     "ProviderError",

@@ -33,7 +33,9 @@ class _OneLineErrors(TyperGroup):
             if isinstance(ctx.obj, dict) and ctx.obj.get("debug"):
                 raise
             kind = type(err).__name__
-            err_console.print(f"[bold red]error[/bold red] ({kind}): {escape(str(err))}")
+            err_console.print(
+                f"[bold red]error[/bold red] ({kind}): {escape(str(err))}", soft_wrap=True
+            )
             raise typer.Exit(1) from err
 
 
@@ -79,6 +81,13 @@ def _root(
 
 # Command modules register their commands on `app` when imported (explicit list, no discovery).
 # --- command registrations (one line per module) ---
+from . import bench as _bench  # noqa: E402,F401
+from . import demo as _demo  # noqa: E402,F401
+from . import eval as _eval  # noqa: E402,F401
+from . import export as _export  # noqa: E402,F401
+from . import runtime_cmds as _runtime_cmds  # noqa: E402,F401
+from . import synth as _synth  # noqa: E402,F401
+from . import train as _train  # noqa: E402,F401
 # --- end of command registrations ---
 
 

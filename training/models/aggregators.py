@@ -21,7 +21,8 @@ def _gram(features: torch.Tensor, divisor: float | None) -> torch.Tensor:
     """
     b, n, c = features.shape
     gram = torch.bmm(features.transpose(1, 2), features)  # (B, c, c)
-    scale = float(n) if divisor is None else divisor
+    # `n` straight from the shape (never float(n)) keeps the point count dynamic when traced.
+    scale = n if divisor is None else divisor
     return (gram / scale).reshape(b, c * c)
 
 

@@ -1,0 +1,293 @@
+"""FAISS search latency, memory and recall versus database size for the index types we ship.
+
+The database holds random unit vectors (256-d, the descriptor contract); each query is a
+noisy copy of one database row (cosine about 0.7 to it, about 0 to the rest), so its exact
+nearest neighbour is known and recall is meaningful. Uniform random vectors have no cluster
+structure, which is the hard case for approximate indexes: real descriptor maps, whose
+neighbouring scans are correlated, usually do better.
+
+Per database size and index type: build time, serialized index size, single-query latency
+(one query per call, as a robot asks; median and p90), batched throughput, recall@1 against
+exact flat search and the rate at which the true source row comes first.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .report import Table, Timing, machine_info
+
+__all__ = ["INDEX_TYPES", "QueryScalingConfig", "run_query_scaling"]
+
+logger = logging.getLogger(__name__)
+
+INDEX_TYPES = ("flat", "hnsw", "ivf")
+DEFAULT_SIZES = (1_000, 10_000, 100_000)
+MILLION = 1_000_000
+
+
+@dataclass(frozen=True)
+class QueryScalingConfig:
+    """What to measure.
+
+    Attributes:
+        sizes: database sizes (a million needs about 1 GB for the vectors alone).
+        index_types: any of "flat", "hnsw", "ivf".
+        dim: descriptor size.
+        queries: queries per size (single-query latency uses the first ``latency_queries``).
+        latency_queries: queries timed one call at a time.
+        k: neighbours asked per query.
+        noise: norm of the noise added to a database row to make a query.
+        hnsw_m, hnsw_ef_construction, hnsw_ef_search: HNSW knobs (pnpgap's IndexSpec defaults).
+        ivf_nlist: IVF cells; ``None`` uses round(4 * sqrt(size)).
+        ivf_nprobe: IVF cells visited per query.
+        threads: FAISS OpenMP threads; ``None`` keeps FAISS's default.
+        seed: seed of the random vectors.
+    """
+
+    sizes: tuple[int, ...] = DEFAULT_SIZES
+    index_types: tuple[str, ...] = INDEX_TYPES
+    dim: int = 256
+    queries: int = 1000
+    latency_queries: int = 200
+    k: int = 5
+    noise: float = 1.0
+    hnsw_m: int = 32
+    hnsw_ef_construction: int = 80
+    hnsw_ef_search: int = 64
+    ivf_nlist: int | None = None
+    ivf_nprobe: int = 8
+    threads: int | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.sizes or min(self.sizes) < 1:
+            raise ValueError(f"sizes must be a non-empty list of values >= 1, got {self.sizes}")
+        unknown = [t for t in self.index_types if t not in INDEX_TYPES]
+        if unknown or not self.index_types:
+            raise ValueError(f"unknown index type(s) {unknown}; choose from {INDEX_TYPES}")
+        for name in ("dim", "queries", "latency_queries", "k", "hnsw_m", "hnsw_ef_construction"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.hnsw_ef_search < 1 or self.ivf_nprobe < 1:
+            raise ValueError("hnsw_ef_search and ivf_nprobe must be >= 1")
+        if self.ivf_nlist is not None and self.ivf_nlist < 1:
+            raise ValueError(f"ivf_nlist must be >= 1 or None, got {self.ivf_nlist}")
+        if not (math.isfinite(self.noise) and self.noise >= 0):
+            raise ValueError(f"noise must be a finite value >= 0, got {self.noise}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+
+
+def _unit(rows: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    unit: npt.NDArray[np.float32] = (rows / np.linalg.norm(rows, axis=1, keepdims=True)).astype(
+        np.float32
+    )
+    return unit
+
+
+def make_vectors(
+    size: int, queries: int, dim: int, noise: float, seed: int
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+    """(database (size, dim), queries (Q, dim), source row of each query (Q,)), unit rows."""
+    rng = np.random.default_rng(seed)
+    database = np.empty((size, dim), dtype=np.float32)
+    chunk = 100_000  # keep the float64 temporaries small for a million rows
+    for start in range(0, size, chunk):
+        stop = min(size, start + chunk)
+        database[start:stop] = _unit(rng.standard_normal((stop - start, dim), dtype=np.float32))
+    sources = rng.integers(0, size, queries)
+    jitter = rng.standard_normal((queries, dim), dtype=np.float32)
+    jitter *= noise / np.linalg.norm(jitter, axis=1, keepdims=True)
+    return database, _unit(database[sources] + jitter), sources.astype(np.int64)
+
+
+def _build(kind: str, database: npt.NDArray[np.float32], config: QueryScalingConfig) -> Any:
+    import faiss
+
+    dim = database.shape[1]
+    index: Any
+    if kind == "flat":
+        index = faiss.IndexFlatIP(dim)
+    elif kind == "hnsw":
+        index = faiss.IndexHNSWFlat(dim, config.hnsw_m, faiss.METRIC_INNER_PRODUCT)
+        index.hnsw.efConstruction = config.hnsw_ef_construction
+        index.hnsw.efSearch = config.hnsw_ef_search
+    else:
+        nlist = _nlist(len(database), config)
+        quantizer = faiss.IndexFlatIP(dim)
+        index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_INNER_PRODUCT)
+        index.train(database)
+        index.nprobe = min(config.ivf_nprobe, nlist)  # the wrapper keeps the quantizer alive
+    index.add(database)
+    return index
+
+
+def _nlist(size: int, config: QueryScalingConfig) -> int:
+    # FAISS wants >= 39 training points per cell; clip so small databases still train.
+    wanted = config.ivf_nlist or max(1, round(4 * math.sqrt(size)))
+    return max(1, min(wanted, size // 39 or 1))
+
+
+def _index_params(kind: str, size: int, config: QueryScalingConfig) -> str:
+    if kind == "hnsw":
+        return f"M={config.hnsw_m} efC={config.hnsw_ef_construction} efS={config.hnsw_ef_search}"
+    if kind == "ivf":
+        nlist = _nlist(size, config)
+        return f"nlist={nlist} nprobe={min(config.ivf_nprobe, nlist)}"
+    return "exact"
+
+
+def _measure(
+    kind: str,
+    database: npt.NDArray[np.float32],
+    queries: npt.NDArray[np.float32],
+    sources: npt.NDArray[np.int64],
+    exact_top1: npt.NDArray[np.int64] | None,
+    config: QueryScalingConfig,
+) -> tuple[dict[str, Any], npt.NDArray[np.int64]]:
+    import faiss
+
+    start = time.perf_counter()
+    index = _build(kind, database, config)
+    build_s = time.perf_counter() - start
+    size_bytes = int(faiss.serialize_index(index).nbytes)
+    index.search(queries[:8], config.k)  # warm-up
+    samples = []
+    for row in queries[: config.latency_queries]:
+        start = time.perf_counter()
+        index.search(row[np.newaxis], config.k)
+        samples.append((time.perf_counter() - start) * 1e3)
+    single = Timing.from_samples(samples)
+    start = time.perf_counter()
+    _, labels = index.search(queries, config.k)
+    batch_ms = (time.perf_counter() - start) * 1e3
+    top1 = labels[:, 0].astype(np.int64)
+    recall = 1.0 if exact_top1 is None else float(np.mean(top1 == exact_top1))
+    return (
+        {
+            "size": len(database),
+            "index": kind,
+            "params": _index_params(kind, len(database), config),
+            "build_s": build_s,
+            "index_bytes": size_bytes,
+            "single_query": single.to_dict(),
+            "batch_query_ms_per_query": batch_ms / len(queries),
+            "recall_at_1_vs_exact": recall,
+            "source_top1_rate": float(np.mean(top1 == sources)),
+        },
+        top1,
+    )
+
+
+def run_query_scaling(config: QueryScalingConfig, *, show_progress: bool = False) -> dict[str, Any]:
+    """Measure every (size, index type) pair; returns a JSON-ready result with ``tables``."""
+    import faiss
+    from tqdm import tqdm
+
+    if config.threads is not None:
+        faiss.omp_set_num_threads(config.threads)
+    rows: list[dict[str, Any]] = []
+    kinds = ["flat", *[t for t in config.index_types if t != "flat"]]
+    for size in tqdm(config.sizes, desc="sizes", disable=not show_progress):
+        database, queries, sources = make_vectors(
+            size, config.queries, config.dim, config.noise, config.seed
+        )
+        exact: npt.NDArray[np.int64] | None = None
+        for kind in kinds:
+            logger.info("query scaling: %s index over %d vectors", kind, size)
+            row, top1 = _measure(kind, database, queries, sources, exact, config)
+            if kind == "flat":
+                exact = top1
+            if kind in config.index_types:
+                rows.append(row)
+        del database
+    result: dict[str, Any] = {
+        "benchmark": "query_scaling",
+        "machine": machine_info(config.threads),
+        "config": {**asdict(config), "sizes": list(config.sizes)},
+        "results": rows,
+    }
+    result["tables"] = [t.to_dict() for t in query_scaling_tables(result)]
+    return result
+
+
+def query_scaling_tables(result: dict[str, Any]) -> list[Table]:
+    """One table: a row per (size, index type)."""
+    rows: list[tuple[str, ...]] = []
+    for r in result["results"]:
+        single = r["single_query"]
+        rows.append(
+            (
+                f"{r['size']:,}",
+                r["index"],
+                r["params"],
+                f"{r['build_s']:.2f}",
+                f"{r['index_bytes'] / 2**20:.1f}",
+                f"{single['median_ms']:.3f}",
+                f"{single['p90_ms']:.3f}",
+                f"{r['batch_query_ms_per_query']:.4f}",
+                f"{r['recall_at_1_vs_exact']:.3f}",
+                f"{r['source_top1_rate']:.3f}",
+            )
+        )
+    cfg = result["config"]
+    return [
+        Table(
+            title=f"FAISS query scaling ({cfg['dim']}-d unit vectors, k={cfg['k']})",
+            columns=(
+                "database",
+                "index",
+                "params",
+                "build [s]",
+                "size [MiB]",
+                "query median [ms]",
+                "query p90 [ms]",
+                "batched [ms/query]",
+                "recall@1 vs exact",
+                "source@1",
+            ),
+            rows=tuple(rows),
+            note=(
+                "Queries are noisy copies of database rows; recall@1 vs exact is the share of "
+                "queries whose approximate top-1 equals exact inner-product search; source@1 is "
+                "the share whose top-1 is the row the query was made from."
+            ),
+        )
+    ]
+
+
+def parse_sizes(text: str) -> tuple[int, ...]:
+    """Parse "1k,10k,100k,1M" into (1000, 10000, 100000, 1000000)."""
+    sizes = []
+    factors = {"k": 1_000, "m": 1_000_000}
+    for part in text.split(","):
+        token = part.strip().lower()
+        if not token:
+            continue
+        factor = factors.get(token[-1], 1)
+        number = token[:-1] if token[-1] in factors else token
+        try:
+            value = int(float(number) * factor)
+        except ValueError as err:
+            raise ValueError(f"cannot read database size {part!r}; use e.g. 1k,10k,100k") from err
+        if value < 1:
+            raise ValueError(f"database size must be >= 1, got {part!r}")
+        sizes.append(value)
+    if not sizes:
+        raise ValueError(f"no database sizes in {text!r}")
+    return tuple(sizes)
+
+
+def sizes_with_million(sizes: Sequence[int], million: bool) -> tuple[int, ...]:
+    """Append 1M when asked and not already listed."""
+    out = tuple(sizes)
+    return (*out, MILLION) if million and MILLION not in out else out

@@ -1,0 +1,404 @@
+"""The paper's runtime table (Table "runtime"), measured side by side on the machine at hand.
+
+For each model: parameters (M) and the time per batch of ``batch`` scans x ``points`` points
+(torch eager, eval, no grad); for PNPGAP also the exported ONNX model through the deployable
+runtime (``pnpgap_infer.runtime.DescriptorModel``). Ratios are taken against PNPGAP torch eager
+*in the same run*, so a busy shared CPU shifts all rows together. The paper's numbers (RTX 3090)
+are printed beside ours. A second table splits the per-scan latency of ``PlaceRecognizer``
+into read, preprocess, descriptor and search.
+
+All models are random-initialised: runtime does not depend on the weights.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .report import Table, Timing, machine_info, time_call
+
+__all__ = ["MODELS", "PAPER", "RuntimeConfig", "run_runtime"]
+
+logger = logging.getLogger(__name__)
+
+MODELS = ("pgap", "pointnetvlad", "overlap_transformer", "logg3d")
+LABELS = {
+    "pgap": "PNPGAP",
+    "pointnetvlad": "PointNetVLAD",
+    "overlap_transformer": "OverlapTransformer",
+    "logg3d": "LOGG3D-Net",
+}
+# Paper Table "runtime" (RTX 3090, batch 20 x 10k points): parameters [M], mean time [ms].
+PAPER: dict[str, tuple[float, float]] = {
+    "pgap": (0.4, 3.38),
+    "pointnetvlad": (19.8, 22.5),
+    "overlap_transformer": (48.2, 11.7),
+    "logg3d": (8.8, 103.5),
+}
+# The compared implementations as built by the authors' factory (shared notes, section h).
+REFERENCE_PARAMS = {
+    "pgap": 89_520,
+    "pointnetvlad": 19_787_081,
+    "overlap_transformer": 48_151_440,
+    "logg3d": 8_834_583,
+}
+# Issue 6 targets on the 2-core CPU, 20 x 10k points.
+TARGET_ORT_MS = 40.0
+TARGET_SPEEDUP = 5.0
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """What to measure.
+
+    Attributes:
+        batch, points: scans per batch and points per scan (paper: 20 x 10,000).
+        repeats, warmup: timed and untimed calls per model (median and spread are reported);
+            the compared models get at most one warm-up call.
+        threads: torch and onnxruntime intra-op threads; ``None`` keeps the libraries' default.
+        device: ``"cpu"`` or ``"cuda"`` (torch models only; onnxruntime stays on CPU).
+        models: registry names to time (PNPGAP is always included: the ratios need it).
+        heavy_repeats: repeats for the compared models, which are 10-100x slower on a CPU;
+            ``None`` uses ``repeats``.
+        onnx: also time PNPGAP exported to ONNX through ``pnpgap_infer``.
+        end_to_end: also time ``PlaceRecognizer`` per scan (read/preprocess/descriptor/search).
+        e2e_repeats: per-scan repetitions of the end-to-end loop.
+        database_size: places in the database the end-to-end query searches.
+        raw_points: points in the synthetic raw scan file read by the end-to-end loop.
+        seed: seed of the random inputs.
+    """
+
+    batch: int = 20
+    points: int = 10_000
+    repeats: int = 20
+    warmup: int = 3
+    threads: int | None = None
+    device: str = "cpu"
+    models: tuple[str, ...] = MODELS
+    heavy_repeats: int | None = 5
+    onnx: bool = True
+    end_to_end: bool = True
+    e2e_repeats: int = 50
+    database_size: int = 1000
+    raw_points: int = 120_000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("batch", "points", "repeats", "e2e_repeats", "database_size", "raw_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.warmup < 0:
+            raise ValueError(f"warmup must be >= 0, got {self.warmup}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+        if self.heavy_repeats is not None and self.heavy_repeats < 1:
+            raise ValueError(f"heavy_repeats must be >= 1, got {self.heavy_repeats}")
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+        unknown = [m for m in self.models if m not in MODELS]
+        if unknown:
+            raise ValueError(f"unknown model(s) {unknown}; choose from {', '.join(MODELS)}")
+
+
+@contextmanager
+def _torch_threads(threads: int | None) -> Iterator[None]:
+    """Set torch's intra-op threads for the run only, restoring the caller's setting."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _synthetic_batch(batch: int, points: int, seed: int) -> npt.NDArray[np.float32]:
+    """Scan-like points: a ground disc plus hedge-like rows, (B, N, 3) float32, metres."""
+    rng = np.random.default_rng(seed)
+    radius = 30.0 * np.sqrt(rng.random((batch, points)))
+    angle = rng.uniform(0, 2 * np.pi, (batch, points))
+    x, y = radius * np.cos(angle), radius * np.sin(angle)
+    on_row = rng.random((batch, points)) < 0.6
+    y = np.where(on_row, np.round(y / 3.0) * 3.0 + 0.3 * rng.standard_normal(y.shape), y)
+    z = np.where(
+        on_row, rng.uniform(-1.0, 2.0, y.shape), -1.0 + 0.03 * rng.standard_normal(y.shape)
+    )
+    return np.stack([x, y, z], axis=-1).astype(np.float32)
+
+
+def _param_count(model: Any) -> int:
+    return int(sum(p.numel() for p in model.parameters()))
+
+
+def _time_torch(
+    kind: str, batch: npt.NDArray[np.float32], config: RuntimeConfig, repeats: int
+) -> tuple[int, Timing, Any]:
+    import torch
+
+    from training.models.registry import build_descriptor_model
+
+    torch.manual_seed(config.seed)
+    model = build_descriptor_model(kind, {}).eval().to(config.device)
+    tensor = torch.from_numpy(batch).to(config.device)
+    sync: Callable[[], None] | None = torch.cuda.synchronize if config.device == "cuda" else None
+
+    def step() -> None:
+        with torch.inference_mode():
+            model(tensor)
+
+    # One warm-up call is plenty for the compared models, which take seconds per batch on a CPU.
+    warmup = config.warmup if kind == "pgap" else min(config.warmup, 1)
+    timing = time_call(step, repeats=repeats, warmup=warmup, sync=sync)
+    return _param_count(model), timing, model
+
+
+def _export_pgap(model: Any, folder: Path, num_points: int) -> Path:
+    from export.onnx_export import export_descriptor
+    from pnpgap_infer.contract import PreprocessConfig
+
+    return export_descriptor(
+        model.cpu(),
+        folder / "model.onnx",
+        preprocess=PreprocessConfig(num_points=num_points),
+        model_kind="pgap",
+        slc_trained=False,
+        extra={"hparams": model.hparams(), "note": "random init, for benchmarking"},
+    )
+
+
+def _time_onnx(
+    model_path: Path, batch: npt.NDArray[np.float32], config: RuntimeConfig, workers: int
+) -> Timing:
+    from pnpgap_infer.runtime import DescriptorModel
+
+    threads = config.threads if workers == 1 else 1
+    runtime = DescriptorModel.from_files(model_path, threads=threads, workers=workers)
+    return time_call(lambda: runtime.embed(batch), repeats=config.repeats, warmup=config.warmup)
+
+
+def _end_to_end(model_path: Path, folder: Path, config: RuntimeConfig) -> dict[str, Any]:
+    """Per-scan latency of the deployable loop, one step at a time on the same scan file."""
+    from pnpgap_infer.io import read_scan
+    from pnpgap_infer.preprocess import preprocess_scan
+    from pnpgap_infer.recognizer import PlaceRecognizer
+
+    rng = np.random.default_rng(config.seed + 1)
+    raw = _synthetic_batch(1, config.raw_points, config.seed + 2)[0]
+    scan = np.concatenate([raw, rng.random((raw.shape[0], 1), dtype=np.float32)], axis=1)
+    scan_path = folder / "000000.bin"
+    scan.astype(np.float32).tofile(scan_path)
+
+    recognizer = PlaceRecognizer.from_files(model_path, threads=config.threads)
+    database = rng.standard_normal((config.database_size, recognizer.descriptor_dim))
+    database /= np.linalg.norm(database, axis=1, keepdims=True)
+    recognizer.add_batch(database.astype(np.float32))
+    preprocess = recognizer.model.preprocess
+
+    points = read_scan(scan_path)
+    batch = preprocess_scan(points, preprocess, source=str(scan_path))[np.newaxis]
+    descriptor = recognizer.model.embed(batch)[0]
+    steps: dict[str, Callable[[], object]] = {
+        "read": lambda: read_scan(scan_path),
+        "preprocess": lambda: preprocess_scan(points, preprocess, source=str(scan_path)),
+        "descriptor": lambda: recognizer.model.embed(batch),
+        "search": lambda: recognizer.query(descriptor, k=5),
+        "total (describe + query)": lambda: recognizer.query(
+            recognizer.describe(read_scan(scan_path), source=str(scan_path)), k=5
+        ),
+    }
+    warmup = max(1, config.warmup)
+    timings = {
+        name: time_call(fn, repeats=config.e2e_repeats, warmup=warmup).to_dict()
+        for name, fn in steps.items()
+    }
+    return {
+        "raw_points": int(points.shape[0]),
+        "database_size": len(recognizer),
+        "index": "flat",
+        "steps": timings,
+    }
+
+
+def run_runtime(config: RuntimeConfig, *, show_progress: bool = False) -> dict[str, Any]:
+    """Measure every model of ``config``; returns a JSON-ready result with ``tables``.
+
+    Raises:
+        ValueError: ``device="cuda"`` without a CUDA-capable torch.
+        ImportError: torch (``pnpgap[train]``) is missing.
+    """
+    try:
+        import torch
+    except ImportError as err:
+        raise ImportError("the runtime benchmark needs torch: pip install 'pnpgap[train]'") from err
+    if config.device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but torch.cuda.is_available() is False")
+    from tqdm import tqdm
+
+    kinds = ["pgap", *[m for m in config.models if m != "pgap"]]
+    batch = _synthetic_batch(config.batch, config.points, config.seed)
+    rows: list[dict[str, Any]] = []
+    e2e: dict[str, Any] | None = None
+    with _torch_threads(config.threads), tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        pgap_model = None
+        for kind in tqdm(kinds, desc="models", disable=not show_progress):
+            repeats = config.repeats if kind == "pgap" else (config.heavy_repeats or config.repeats)
+            logger.info("timing %s (torch eager, %s, %d repeats)", kind, config.device, repeats)
+            params, timing, model = _time_torch(kind, batch, config, repeats)
+            if kind == "pgap":
+                pgap_model = model
+            rows.append(_row(kind, "torch eager", config.device, params, timing))
+        if config.onnx and pgap_model is not None:
+            model_path = _export_pgap(pgap_model, folder, config.points)
+            threads = config.threads or 1
+            variants = [(1, f"onnxruntime fp32 (threads={config.threads})")]
+            if threads > 1:
+                variants.append((threads, f"onnxruntime fp32 (threads=1, workers={threads})"))
+            for workers, label in variants:
+                timing = _time_onnx(model_path, batch, config, workers)
+                rows.append(_row("pgap", label, "cpu", _param_count(pgap_model), timing))
+            if config.end_to_end:
+                e2e = _end_to_end(model_path, folder, config)
+    base = rows[0]["time"]["median_ms"]
+    for row in rows:
+        row["ratio_to_pnpgap_torch"] = row["time"]["median_ms"] / base
+    result: dict[str, Any] = {
+        "benchmark": "runtime",
+        "machine": machine_info(config.threads, config.device),
+        "config": {**asdict(config), "models": list(config.models)},
+        "models": rows,
+        "end_to_end": e2e,
+        "targets": _targets(rows),
+    }
+    result["tables"] = [t.to_dict() for t in runtime_tables(result)]
+    return result
+
+
+def _row(kind: str, backend: str, device: str, params: int, timing: Timing) -> dict[str, Any]:
+    paper_params_m, paper_ms = PAPER[kind]
+    return {
+        "model": kind,
+        "label": LABELS[kind],
+        "backend": backend,
+        "device": device,
+        "params": params,
+        "reference_params": REFERENCE_PARAMS[kind],
+        "paper_params_m": paper_params_m,
+        "paper_ms_rtx3090": paper_ms,
+        "paper_ratio_to_pnpgap": paper_ms / PAPER["pgap"][1],
+        "time": timing.to_dict(),
+    }
+
+
+def _targets(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Issue 6 speed targets, for the onnxruntime rows against PNPGAP torch eager."""
+    torch_ms = rows[0]["time"]["median_ms"]
+    ort = [r for r in rows if r["backend"].startswith("onnxruntime")]
+    if not ort:
+        return {}
+    best = min(ort, key=lambda r: r["time"]["median_ms"])
+    best_ms = best["time"]["median_ms"]
+    return {
+        "best_onnxruntime_backend": best["backend"],
+        "best_onnxruntime_median_ms": best_ms,
+        "max_ms": TARGET_ORT_MS,
+        "meets_max_ms": best_ms <= TARGET_ORT_MS,
+        "speedup_vs_torch_eager": torch_ms / best_ms,
+        "min_speedup": TARGET_SPEEDUP,
+        "meets_min_speedup": torch_ms / best_ms >= TARGET_SPEEDUP,
+    }
+
+
+def runtime_tables(result: dict[str, Any]) -> list[Table]:
+    """The runtime table (ours beside the paper's) and the end-to-end latency table."""
+    cfg = result["config"]
+    rows = []
+    for r in result["models"]:
+        t = r["time"]
+        rows.append(
+            (
+                f"{r['label']} [{r['backend']}]",
+                f"{r['params'] / 1e6:.3f}",
+                f"{r['reference_params'] / 1e6:.3f}",
+                f"{r['paper_params_m']:.1f}",
+                f"{t['mean_ms']:.1f}",
+                f"{t['median_ms']:.1f}",
+                f"{t['min_ms']:.1f}-{t['max_ms']:.1f} (n={t['repeats']})",
+                f"{r['ratio_to_pnpgap_torch']:.2f}x",
+                f"{r['paper_ms_rtx3090']:.2f}",
+                f"{r['paper_ratio_to_pnpgap']:.2f}x",
+            )
+        )
+    note = (
+        "Params: ours (trainable parameters as built here), ref (the authors' factory, incl. "
+        "layers never used in forward), paper. Ratio: median / PNPGAP torch-eager median in "
+        "this run. Paper: RTX 3090 mean."
+    )
+    tables = [
+        Table(
+            title=(
+                f"Runtime per batch of {cfg['batch']} scans x {cfg['points']} points "
+                f"({cfg['device']}, threads={cfg['threads']})"
+            ),
+            columns=(
+                "model [backend]",
+                "params [M]",
+                "ref [M]",
+                "paper [M]",
+                "mean [ms]",
+                "median [ms]",
+                "spread [ms]",
+                "ratio",
+                "paper [ms]",
+                "paper ratio",
+            ),
+            rows=tuple(rows),
+            note=note,
+        )
+    ]
+    targets = result.get("targets") or {}
+    if targets:
+        tables[0] = Table(
+            title=tables[0].title,
+            columns=tables[0].columns,
+            rows=tables[0].rows,
+            note=note + f" Targets (issue 6): onnxruntime <= {targets['max_ms']:.0f} ms: "
+            f"{'met' if targets['meets_max_ms'] else 'NOT met'} "
+            f"({targets['best_onnxruntime_median_ms']:.1f} ms); >= "
+            f"{targets['min_speedup']:.0f}x torch eager: "
+            f"{'met' if targets['meets_min_speedup'] else 'NOT met'} "
+            f"({targets['speedup_vs_torch_eager']:.1f}x).",
+        )
+    e2e = result.get("end_to_end")
+    if e2e:
+        e2e_rows = tuple(
+            (
+                name,
+                f"{t['mean_ms']:.2f}",
+                f"{t['median_ms']:.2f}",
+                f"{t['p90_ms']:.2f}",
+                f"{t['min_ms']:.2f}-{t['max_ms']:.2f}",
+            )
+            for name, t in e2e["steps"].items()
+        )
+        tables.append(
+            Table(
+                title=(
+                    f"PlaceRecognizer per scan ({e2e['raw_points']} raw points, "
+                    f"{e2e['database_size']} places, {e2e['index']} index)"
+                ),
+                columns=("step", "mean [ms]", "median [ms]", "p90 [ms]", "spread [ms]"),
+                rows=e2e_rows,
+            )
+        )
+    return tables

@@ -1,0 +1,205 @@
+"""``pnpgap index build``, ``pnpgap query`` and ``pnpgap info``: thin wrappers over the runtime.
+
+Paths are checked by the library (not by ``exists=True``), so a missing or damaged file is one
+red error line naming it and exit code 1, like every other bad input.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from . import app
+
+index_app = typer.Typer(
+    help="Build and extend place databases.", no_args_is_help=True, rich_markup_mode="rich"
+)
+app.add_typer(index_app, name="index")
+
+_INDEX_TYPES = ("flat", "hnsw", "ivf")  # equal to pnpgap_infer.index.INDEX_TYPES (a test checks)
+
+
+def _check_index_type(value: str | None) -> str | None:
+    if value is not None and value not in _INDEX_TYPES:
+        raise typer.BadParameter(f"unknown index type {value!r}; choose {', '.join(_INDEX_TYPES)}")
+    return value
+
+
+def _check_threads(value: int | None) -> int | None:
+    if value is not None and value < 1:
+        raise typer.BadParameter(f"must be >= 1, got {value}")
+    return value
+
+
+def _print_json(values: Any) -> None:
+    typer.echo(json.dumps(values, indent=2))
+
+
+@index_app.command("build")
+def index_build(
+    scans: list[str] = typer.Argument(
+        ..., help="Scan files, folders, glob patterns ('seq/*.bin') and bags, in order."
+    ),
+    db: Path = typer.Option(..., "--db", help="Database to write (index.faiss + index.json)."),
+    model: Path | None = typer.Option(
+        None, "--model", help="ONNX model (default: the database's own, or the shipped one)."
+    ),
+    poses: Path | None = typer.Option(
+        None, "--poses", help="positions.txt: one 'x y z' line per scan, in order."
+    ),
+    format: str | None = typer.Option(
+        None, "--format", help="Reader overriding extensions: bin, npy, pcd, ply."
+    ),
+    topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic of the bags."),
+    index_type: str | None = typer.Option(
+        None, "--index-type", callback=_check_index_type, help="flat (exact, default) | hnsw | ivf."
+    ),
+    append: bool = typer.Option(
+        False, "--append", help="Add to an existing database; resumes: known scans are skipped."
+    ),
+    save_every: int = typer.Option(100, "--save-every", min=1, help="Save every N new scans."),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip unreadable/empty scans."),
+    threads: int | None = typer.Option(
+        None, "--threads", callback=_check_threads, help="onnxruntime intra-op threads."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Describe scans with the model and store them in a place database.
+
+    Examples:
+      pnpgap index build seq/point_cloud --poses seq/positions.txt --db map/index.faiss
+      pnpgap index build 'drives/*.bag' --topic /velodyne_points --db map/index.faiss --append
+      pnpgap index build scans/ --db big/index.faiss --index-type hnsw
+    """
+    from ..build import build_database
+    from ..index import IndexSpec
+
+    summary = build_database(
+        scans,
+        db,
+        model=model,
+        poses=poses,
+        format=format,
+        topic=topic,
+        index_spec=IndexSpec(index_type=index_type) if index_type is not None else None,
+        append=append,
+        save_every=save_every,
+        skip_bad=skip_bad,
+        show_progress=not as_json,
+        threads=threads,
+    )
+    facts = {
+        "database": str(summary.manifest_path),
+        "total": summary.total,
+        "added": summary.added,
+        "skipped_existing": summary.skipped_existing,
+        "skipped_bad": summary.skipped_bad,
+        "count": summary.count,
+        "seconds": round(summary.seconds, 3),
+    }
+    if as_json:
+        _print_json(facts)
+        return
+    Console().print(
+        f"[green]{summary.added}[/green] scans added ({summary.skipped_existing} already there, "
+        f"{summary.skipped_bad} skipped); {summary.count} places in {summary.manifest_path} "
+        f"({summary.seconds:.1f} s)"
+    )
+
+
+@app.command()
+def query(
+    scan: Path = typer.Argument(..., help="The query scan (.bin, .npy, .pcd, .ply)."),
+    db: Path = typer.Option(..., "--db", help="The database (index.faiss or index.json)."),
+    model: Path | None = typer.Option(
+        None, "--model", help="ONNX model (default: the one the database was built with)."
+    ),
+    k: int = typer.Option(5, "-k", "--top-k", min=1, help="Number of matches."),
+    format: str | None = typer.Option(None, "--format", help="Reader: bin, npy, pcd, ply."),
+    min_similarity: float | None = typer.Option(
+        None, "--min-similarity", help="Drop matches below this inner product."
+    ),
+    threads: int | None = typer.Option(
+        None, "--threads", callback=_check_threads, help="onnxruntime intra-op threads."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print the matches as JSON."),
+) -> None:
+    """Find the places in a database most similar to a scan.
+
+    Examples:
+      pnpgap query scan.bin --db map/index.faiss
+      pnpgap query scan.pcd --db map/index.faiss -k 10 --json
+      pnpgap query scan.npy --db map/index.faiss --model other/model.onnx
+    """
+    from ..io import read_scan
+    from ..recognizer import PlaceRecognizer
+
+    points = read_scan(scan, format)
+    recognizer = PlaceRecognizer.from_database(db, model, threads=threads)
+    descriptor = recognizer.describe(points, source=str(scan))
+    matches = recognizer.query(descriptor, k, min_similarity=min_similarity)
+    if as_json:
+        _print_json([match.to_dict() for match in matches])
+        return
+    table = Table(title=f"{scan} vs {db} ({len(recognizer)} places)")
+    for column in ("rank", "scan id", "similarity", "distance", "pose (x, y, z)", "time (s)"):
+        table.add_column(column, justify="left" if column in ("scan id",) else "right")
+    for match in matches:
+        pose = "-" if match.pose is None else ", ".join(f"{v:.2f}" for v in match.pose)
+        stamp = "-" if match.timestamp is None else f"{match.timestamp:.3f}"
+        table.add_row(
+            str(match.rank),
+            match.scan_id,
+            f"{match.similarity:.4f}",
+            f"{match.distance:.4f}",
+            pose,
+            stamp,
+        )
+    Console().print(table)
+
+
+@app.command()
+def info(
+    file: Path = typer.Argument(..., help="A model (.onnx), database (.faiss), bag or scan."),
+    format: str | None = typer.Option(None, "--format", help="Read FILE as this scan format."),
+    topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic of a bag."),
+    as_json: bool = typer.Option(False, "--json", help="Print the facts as JSON."),
+) -> None:
+    """Describe a model (sidecar, inputs/outputs), database (count, dim, type, model) or scan.
+
+    Examples:
+      pnpgap info model.onnx
+      pnpgap info map/index.faiss --json
+      pnpgap info 000000.bin
+    """
+    from ..file_info import describe_file
+
+    facts = describe_file(file, format=format, topic=topic)
+    if as_json:
+        _print_json(facts)
+        return
+    table = Table(title=f"{facts['kind']}: {facts['path']}", show_header=False)
+    table.add_column("key", style="bold")
+    table.add_column("value")
+    for key, value in _flatten(facts):
+        table.add_row(key, value)
+    Console().print(table)
+
+
+def _flatten(values: dict[str, Any], prefix: str = "") -> list[tuple[str, str]]:
+    rows: list[tuple[str, str]] = []
+    for key, value in values.items():
+        if key in ("kind", "path") and not prefix:
+            continue
+        if isinstance(value, dict):
+            rows.extend(_flatten(value, f"{prefix}{key}."))
+        else:
+            rows.append(
+                (f"{prefix}{key}", json.dumps(value) if not isinstance(value, str) else value)
+            )
+    return rows

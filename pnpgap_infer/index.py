@@ -1,0 +1,642 @@
+"""The place database: a FAISS index of unit descriptors plus per-place metadata, saved atomically.
+
+On disk a database named ``map/index.faiss`` is a *generation* of three data files and one
+manifest that names them::
+
+    map/index.json           manifest: format_version, generation, descriptor_dim, metric,
+                             index_type, model_onnx_sha256, model_path, count, and for each
+                             data file its name, size and sha256
+    map/index.g000007.faiss  the FAISS index (row r = the r-th added place)
+    map/index.g000007.ids    place ids, one per line (UTF-8 text)
+    map/index.g000007.npz    poses (N, 3) float64, timestamps (N,) float64 seconds,
+                             segments (N,) int32 (NaN / INT32_MIN mean "not given"); no pickle
+
+**Crash safety.** ``save`` writes the next generation's data files under new names and fsyncs
+them, then writes the manifest to a temporary file, fsyncs it and switches with one atomic
+``os.replace``; only then are older generations deleted. A crash at any point leaves either
+the previous manifest with its (untouched) files or the new one: never a mix.
+
+**Threads.** Any number of threads may call :meth:`PlaceDatabase.search`, ``len()`` and
+:meth:`PlaceDatabase.save` at once (FAISS searches release the GIL and run in parallel);
+:meth:`PlaceDatabase.add` takes an exclusive lock, so a query sees the database either before
+or after an add, never half of one. A save holds the shared lock only while it copies the
+database into memory (~0.1 s per 50k places), then writes the files without it; it saves the
+state of that moment. Several processes writing the same files are not supported.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import threading
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from ._index_files import (
+    DATABASE_KIND,
+    FORMAT_VERSION,
+    encode_ids,
+    encode_metadata,
+    fsync_dir,
+    generation_pattern,
+    parse_ids,
+    parse_metadata,
+    read_data_file,
+    read_manifest,
+    remove_other_generations,
+    sha256_of,
+    write_durable,
+)
+from ._index_memory import NO_SEGMENT, MetadataColumns, ReadWriteLock, as_column
+from .contract import DESCRIPTOR_DIM, METRIC
+from .errors import IndexMismatchError, ModelContractError
+
+__all__ = [
+    "DATABASE_KIND",
+    "FORMAT_VERSION",
+    "INDEX_TYPES",
+    "IndexSpec",
+    "Match",
+    "PlaceDatabase",
+    "manifest_path_for",
+]
+
+logger = logging.getLogger(__name__)
+
+INDEX_TYPES = ("flat", "hnsw", "ivf")
+UNIT_NORM_TOLERANCE = 1e-3  # fp16 models give norms within ~1e-4; anything further is a bug
+_FAISS_HINT = "the place database needs faiss: pip install faiss-cpu"
+
+
+def _faiss() -> Any:
+    """faiss, imported on first use so ``import pnpgap_infer`` and ``pnpgap --help`` stay fast."""
+    try:
+        import faiss
+    except ImportError as err:
+        raise ImportError(_FAISS_HINT) from err
+    return faiss
+
+
+@dataclass(frozen=True)
+class IndexSpec:
+    """Which FAISS index backs the database, and its tuning knobs.
+
+    Attributes:
+        index_type: ``"flat"`` (exact inner product, the default), ``"hnsw"`` (graph, fast
+            approximate search for large maps) or ``"ivf"`` (inverted lists; exact flat search
+            until ``ivf_train_size`` places exist, then trained once on them).
+        hnsw_m: HNSW neighbours per node.
+        hnsw_ef_construction: HNSW build-time beam width.
+        hnsw_ef_search: HNSW query-time beam width (recall vs speed).
+        ivf_nlist: IVF cells.
+        ivf_nprobe: IVF cells visited per query.
+    """
+
+    index_type: str = "flat"
+    hnsw_m: int = 32
+    hnsw_ef_construction: int = 80
+    hnsw_ef_search: int = 64
+    ivf_nlist: int = 64
+    ivf_nprobe: int = 8
+
+    def __post_init__(self) -> None:
+        if self.index_type not in INDEX_TYPES:
+            raise ValueError(
+                f"index_type must be one of {list(INDEX_TYPES)}, got {self.index_type!r}"
+            )
+        for name in ("hnsw_m", "hnsw_ef_construction", "hnsw_ef_search", "ivf_nlist"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 1 <= self.ivf_nprobe <= self.ivf_nlist:
+            raise ValueError(
+                f"ivf_nprobe must be in 1..ivf_nlist ({self.ivf_nlist}), got {self.ivf_nprobe}"
+            )
+
+    @property
+    def ivf_train_size(self) -> int:
+        """Places needed before the IVF quantiser is trained (FAISS asks for ~39 per cell)."""
+        return 39 * self.ivf_nlist
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict, as stored in the manifest."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> IndexSpec:
+        """Inverse of :meth:`to_dict`; an unknown key is an error naming it."""
+        unknown = sorted(set(values) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unknown index_spec key(s) {unknown}")
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class Match:
+    """One retrieved place.
+
+    Attributes:
+        rank: 0 for the best match.
+        row: the place's row in the database (order of addition).
+        scan_id: the place id given at ``add`` (or the row number as text).
+        similarity: inner product of the unit descriptors, in [-1, 1]; higher is more alike.
+        distance: L2 distance of the unit descriptors, ``sqrt(2 - 2 * similarity)``.
+        pose: the place's (x, y, z) in metres, if one was given.
+        timestamp: the place's time in seconds, if one was given.
+        segment: the place's segment label, if one was given.
+    """
+
+    rank: int
+    row: int
+    scan_id: str
+    similarity: float
+    distance: float
+    pose: tuple[float, float, float] | None
+    timestamp: float | None
+    segment: int | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (``pnpgap query --json``)."""
+        values = asdict(self)
+        values["pose"] = list(self.pose) if self.pose is not None else None
+        return values
+
+
+def manifest_path_for(path: str | Path) -> Path:
+    """``map/index.faiss`` (or ``map/index.json``) -> ``map/index.json``."""
+    return Path(path).with_suffix(".json")
+
+
+class PlaceDatabase:
+    """Unit descriptors of visited places with their ids, poses, timestamps and segments.
+
+    Build an empty one with the constructor, or :meth:`load` a saved one. See the module
+    docstring for the file layout, the crash-safety and the thread-safety guarantees.
+    """
+
+    def __init__(
+        self,
+        descriptor_dim: int = DESCRIPTOR_DIM,
+        *,
+        spec: IndexSpec | None = None,
+        model_onnx_sha256: str | None = None,
+        model_path: str | None = None,
+    ) -> None:
+        """Create an empty database.
+
+        Args:
+            descriptor_dim: D of every descriptor it will hold.
+            spec: the FAISS index to use; default exact flat inner product.
+            model_onnx_sha256: hash of the model whose descriptors it holds (checked on load).
+            model_path: where that model lives, so ``pnpgap query`` can find it again.
+        """
+        if descriptor_dim < 1:
+            raise ValueError(f"descriptor_dim must be >= 1, got {descriptor_dim}")
+        self._dim = descriptor_dim
+        self._spec = spec or IndexSpec()
+        self.model_onnx_sha256 = model_onnx_sha256
+        self.model_path = model_path
+        self._index: Any = self._new_index(trained_ivf=False)
+        self._ids: list[str] = []
+        self._rows: dict[str, int] = {}
+        self._columns = MetadataColumns()
+        self._lock = ReadWriteLock()
+        self._save_lock = threading.Lock()
+        self._generation = 0
+        self.path: Path | None = None
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def descriptor_dim(self) -> int:
+        """D, the length of each stored descriptor."""
+        return self._dim
+
+    @property
+    def spec(self) -> IndexSpec:
+        """The FAISS index choice and its parameters."""
+        return self._spec
+
+    @property
+    def storage(self) -> str:
+        """The index kind in use now: ``"ivf"`` is ``"flat"`` until it has been trained."""
+        faiss = _faiss()
+        if isinstance(self._index, faiss.IndexHNSW):
+            return "hnsw"
+        if isinstance(self._index, faiss.IndexIVF):
+            return "ivf"
+        return "flat"
+
+    @property
+    def generation(self) -> int:
+        """Generation number of the last save or load (0 for a database never saved)."""
+        return self._generation
+
+    def __len__(self) -> int:
+        return self._columns.count
+
+    def __contains__(self, scan_id: object) -> bool:
+        return scan_id in self._rows
+
+    def row_of(self, scan_id: str) -> int | None:
+        """Row of a place id, or ``None`` if it is not in the database."""
+        return self._rows.get(scan_id)
+
+    @property
+    def scan_ids(self) -> tuple[str, ...]:
+        """All place ids in row order (a copy)."""
+        with self._lock.read():
+            return tuple(self._ids)
+
+    # ------------------------------------------------------------------ adding
+    def add(
+        self,
+        descriptors: npt.ArrayLike,
+        *,
+        poses: npt.ArrayLike | None = None,
+        timestamps: npt.ArrayLike | None = None,
+        scan_ids: Sequence[str | None] | None = None,
+        segments: npt.ArrayLike | None = None,
+    ) -> list[int]:
+        """Append places; returns their rows.
+
+        Args:
+            descriptors: (M, D) unit descriptors (a single (D,) is accepted too).
+            poses: (M, 3) x, y, z in metres; NaN rows mean "unknown".
+            timestamps: (M,) seconds; NaN means "unknown".
+            scan_ids: M unique ids without line breaks; ``None`` entries become the row number.
+            segments: (M,) integer segment labels.
+
+        Raises:
+            ModelContractError: wrong dimension, non-finite or non-unit descriptors.
+            ValueError: metadata of the wrong length/shape, or a duplicate/invalid id.
+        """
+        vectors = self.check_descriptors(descriptors)
+        count = len(vectors)
+        pose_array = as_column(poses, count, (count, 3), np.float64, "poses", np.nan)
+        time_array = as_column(timestamps, count, (count,), np.float64, "timestamps", np.nan)
+        if segments is None:
+            segment_array = np.full(count, NO_SEGMENT, dtype=np.int32)
+        else:
+            segment_array = np.asarray(segments).reshape(-1)
+            if segment_array.shape != (count,) or segment_array.dtype.kind not in "iu":
+                raise ValueError(f"segments must be {count} integers, got {segment_array!r}")
+            segment_array = segment_array.astype(np.int32)
+        if scan_ids is not None and len(scan_ids) != count:
+            raise ValueError(f"got {count} descriptors but {len(scan_ids)} scan ids")
+        with self._lock.write():
+            start = self._columns.count
+            ids = [
+                str(start + i) if scan_ids is None or scan_ids[i] is None else str(scan_ids[i])
+                for i in range(count)
+            ]
+            self._check_new_ids(ids)
+            self._add_vectors(vectors)
+            self._columns.append(pose_array, time_array, segment_array)
+            self._ids.extend(ids)
+            self._rows.update((scan_id, start + i) for i, scan_id in enumerate(ids))
+            logger.debug("added %d place(s); database holds %d", count, start + count)
+            return list(range(start, start + count))
+
+    def check_descriptors(self, descriptors: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """Validate descriptors: (M, D) or (D,), finite, unit norm. Returns (M, D) float32.
+
+        Raises:
+            ModelContractError: wrong shape/dimension, non-finite values or norm far from 1.
+        """
+        array = np.asarray(descriptors)
+        if array.dtype.kind not in "fiu":
+            raise ModelContractError(f"descriptors must be real numbers, got dtype {array.dtype}")
+        if array.ndim == 1:
+            array = array[np.newaxis]
+        if array.ndim != 2 or array.shape[1] != self._dim:
+            raise ModelContractError(
+                f"descriptors must have shape (M, {self._dim}) or ({self._dim},) for this "
+                f"database, got {np.asarray(descriptors).shape}"
+            )
+        vectors = np.ascontiguousarray(array, dtype=np.float32)
+        if not np.isfinite(vectors).all():
+            raise ModelContractError("descriptors contain NaN or inf")
+        norms = np.linalg.norm(vectors, axis=1)
+        bad = np.flatnonzero(np.abs(norms - 1.0) > UNIT_NORM_TOLERANCE)
+        if bad.size:
+            raise ModelContractError(
+                f"descriptors must have unit L2 norm (within {UNIT_NORM_TOLERANCE}); row "
+                f"{int(bad[0])} has norm {float(norms[bad[0]]):.6f}"
+            )
+        return vectors
+
+    def _check_new_ids(self, ids: list[str]) -> None:
+        seen: set[str] = set()
+        for scan_id in ids:
+            if not scan_id or "\n" in scan_id or "\r" in scan_id:
+                raise ValueError(f"scan id {scan_id!r} must be non-empty and on one line")
+            if scan_id in self._rows or scan_id in seen:
+                row = self._rows.get(scan_id)
+                where = f" (row {row})" if row is not None else " (twice in this batch)"
+                raise ValueError(f"scan id {scan_id!r} is already in the database{where}")
+            seen.add(scan_id)
+
+    def _new_index(self, *, trained_ivf: bool) -> Any:
+        faiss = _faiss()
+        spec = self._spec
+        if spec.index_type == "hnsw":
+            index = faiss.IndexHNSWFlat(self._dim, spec.hnsw_m, faiss.METRIC_INNER_PRODUCT)
+            index.hnsw.efConstruction = spec.hnsw_ef_construction
+            return index
+        if spec.index_type == "ivf" and trained_ivf:
+            quantizer = faiss.IndexFlatIP(self._dim)
+            return faiss.IndexIVFFlat(
+                quantizer, self._dim, spec.ivf_nlist, faiss.METRIC_INNER_PRODUCT
+            )
+        return faiss.IndexFlatIP(self._dim)
+
+    def _add_vectors(self, vectors: npt.NDArray[np.float32]) -> None:
+        self._index.add(vectors)
+        spec = self._spec
+        if spec.index_type == "ivf" and self.storage == "flat":
+            total = self._index.ntotal
+            if total >= spec.ivf_train_size:
+                staged = self._index.reconstruct_n(0, total)
+                index = self._new_index(trained_ivf=True)
+                index.train(staged)
+                index.add(staged)
+                self._index = index
+                logger.debug("trained IVF (%d cells) on %d places", spec.ivf_nlist, total)
+
+    # ------------------------------------------------------------------ searching
+    def search(
+        self,
+        descriptor: npt.ArrayLike,
+        k: int = 5,
+        *,
+        exclude_recent: int = 0,
+        exclude_recent_s: float | None = None,
+        timestamp: float | None = None,
+        pose: npt.ArrayLike | None = None,
+        max_distance_m: float | None = None,
+        min_similarity: float | None = None,
+    ) -> list[Match]:
+        """The ``k`` most similar places, best first, after the optional filters.
+
+        Args:
+            descriptor: (D,) unit descriptor of the query.
+            k: at most this many matches.
+            exclude_recent: ignore the last N added places (the robot's own recent frames).
+            exclude_recent_s: ignore places newer than ``timestamp - exclude_recent_s``
+                (needs timestamps on every place).
+            timestamp: the query's time in seconds; default the newest stored timestamp.
+            pose: the query's (x, y, z), needed by ``max_distance_m``.
+            max_distance_m: only places within this many metres of ``pose`` (places without
+                a pose are skipped).
+            min_similarity: drop matches whose similarity is below this.
+
+        Returns:
+            Up to ``k`` matches; an empty list when nothing qualifies.
+
+        Raises:
+            ModelContractError: bad descriptor.
+            ValueError: bad arguments, or a filter whose metadata is missing.
+        """
+        query = self.check_descriptors(descriptor)
+        if query.shape[0] != 1:
+            raise ValueError(f"search takes one descriptor, got {query.shape[0]}")
+        if k < 1:
+            raise ValueError(f"k must be >= 1, got {k}")
+        if exclude_recent < 0:
+            raise ValueError(f"exclude_recent must be >= 0 frames, got {exclude_recent}")
+        if exclude_recent_s is not None and not (
+            math.isfinite(exclude_recent_s) and exclude_recent_s >= 0
+        ):
+            raise ValueError(f"exclude_recent_s must be >= 0 seconds, got {exclude_recent_s}")
+        if max_distance_m is not None and pose is None:
+            raise ValueError("max_distance_m needs the query's pose (pose=(x, y, z))")
+        with self._lock.read():
+            allowed = self._columns.allowed_rows(
+                exclude_recent, exclude_recent_s, timestamp, pose, max_distance_m
+            )
+            if allowed is None or (isinstance(allowed, np.ndarray) and not allowed.any()):
+                return []
+            stop = allowed if isinstance(allowed, int) else int(allowed.sum())
+            similarities, rows = self._search(query, min(k, stop), allowed)
+            return self._matches(similarities, rows, min_similarity)
+
+    def _search(
+        self, query: npt.NDArray[np.float32], k: int, allowed: int | npt.NDArray[np.bool_]
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+        faiss = _faiss()
+        keep_alive: Any = None
+        selector: Any = None
+        if isinstance(allowed, np.ndarray):
+            keep_alive = np.packbits(allowed, bitorder="little")
+            selector = faiss.IDSelectorBitmap(len(allowed), faiss.swig_ptr(keep_alive))
+        elif allowed < self._index.ntotal:
+            selector = faiss.IDSelectorRange(0, allowed)
+        storage = self.storage
+        if storage == "hnsw":
+            params = faiss.SearchParametersHNSW(efSearch=max(self._spec.hnsw_ef_search, k))
+        elif storage == "ivf":
+            params = faiss.SearchParametersIVF(nprobe=self._spec.ivf_nprobe)
+        else:
+            params = faiss.SearchParameters()
+        if selector is not None:
+            params.sel = selector
+        similarities, rows = self._index.search(query, k, params=params)
+        del keep_alive  # the bitmap must outlive the search call above
+        return similarities[0], rows[0]
+
+    def _matches(
+        self,
+        similarities: npt.NDArray[np.float32],
+        rows: npt.NDArray[np.int64],
+        min_similarity: float | None,
+    ) -> list[Match]:
+        matches: list[Match] = []
+        for similarity, row in zip(similarities.tolist(), rows.tolist(), strict=True):
+            if row < 0 or (min_similarity is not None and similarity < min_similarity):
+                continue
+            pose = self._columns.poses[row]
+            stamp = float(self._columns.timestamps[row])
+            segment = int(self._columns.segments[row])
+            matches.append(
+                Match(
+                    rank=len(matches),
+                    row=row,
+                    scan_id=self._ids[row],
+                    similarity=float(similarity),
+                    distance=math.sqrt(max(0.0, 2.0 - 2.0 * float(similarity))),
+                    pose=None
+                    if np.isnan(pose).any()
+                    else (float(pose[0]), float(pose[1]), float(pose[2])),
+                    timestamp=None if math.isnan(stamp) else stamp,
+                    segment=None if segment == NO_SEGMENT else segment,
+                )
+            )
+        return matches
+
+    # ------------------------------------------------------------------ saving / loading
+    def summary(self) -> dict[str, Any]:
+        """Manifest-like facts (count, dim, type, model hash...) for ``pnpgap info``."""
+        return {
+            "kind": DATABASE_KIND,
+            "format_version": FORMAT_VERSION,
+            "generation": self._generation,
+            "descriptor_dim": self._dim,
+            "metric": METRIC,
+            "index_type": self._spec.index_type,
+            "storage": self.storage,
+            "index_spec": self._spec.to_dict(),
+            "model_onnx_sha256": self.model_onnx_sha256,
+            "model_path": self.model_path,
+            "count": len(self),
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write the database atomically (see module docstring); returns the manifest path.
+
+        Raises:
+            IndexMismatchError: the manifest path holds a file that is not a pnpgap database
+                (for instance a model sidecar of the same stem), which is never overwritten.
+            OSError: the folder is not writable or the disk is full (the old database stays).
+        """
+        manifest_path = manifest_path_for(path)
+        folder, stem = manifest_path.parent, manifest_path.stem
+        folder.mkdir(parents=True, exist_ok=True)
+        with self._save_lock:
+            with self._lock.read():  # only while copying to memory: the disk writes run unlocked
+                payloads = self._payloads()
+                summary = self.summary()
+            generation = self._next_generation(manifest_path)
+            names = {
+                key: f"{stem}.g{generation:06d}.{ext}"
+                for key, ext in (("faiss", "faiss"), ("ids", "ids"), ("metadata", "npz"))
+            }
+            files: dict[str, dict[str, Any]] = {}
+            for key, data in payloads.items():
+                write_durable(folder / names[key], data)
+                files[key] = {"name": names[key], "bytes": len(data), "sha256": sha256_of(data)}
+            manifest = summary | {"generation": generation, "files": files}
+            temp = folder / f".{manifest_path.name}.{os.getpid()}.tmp"
+            write_durable(temp, json.dumps(manifest, indent=2).encode() + b"\n")
+            os.replace(temp, manifest_path)  # the commit point
+            fsync_dir(folder)
+            self._generation = generation
+            self.path = manifest_path.with_suffix(".faiss")
+            remove_other_generations(folder, stem, keep=set(names.values()))
+        logger.debug(
+            "saved %d places to %s (generation %d)", summary["count"], manifest_path, generation
+        )
+        return manifest_path
+
+    def _payloads(self) -> dict[str, bytes]:
+        count = self._columns.count
+        return {
+            "faiss": _faiss().serialize_index(self._index).tobytes(),
+            "ids": encode_ids(self._ids),
+            "metadata": encode_metadata(
+                self._columns.poses[:count],
+                self._columns.timestamps[:count],
+                self._columns.segments[:count],
+            ),
+        }
+
+    def _next_generation(self, manifest_path: Path) -> int:
+        """One past every generation seen: ours, the manifest's and stray files of crashed saves."""
+        highest = self._generation
+        if manifest_path.exists():
+            highest = max(highest, int(read_manifest(manifest_path)["generation"]))
+        pattern = generation_pattern(manifest_path.stem)
+        for entry in manifest_path.parent.iterdir():
+            found = pattern.match(entry.name)
+            if found:
+                highest = max(highest, int(found.group(1)))
+        return highest + 1
+
+    @classmethod
+    def load(
+        cls,
+        path: str | Path,
+        *,
+        expected_model_sha256: str | None = None,
+        expected_dim: int | None = None,
+    ) -> PlaceDatabase:
+        """Load a saved database and check it against the model that will query it.
+
+        Args:
+            path: ``index.faiss`` (or its manifest ``index.json``).
+            expected_model_sha256: the querying model's ONNX hash; must equal the stored one.
+            expected_dim: the querying model's descriptor dimension.
+
+        Raises:
+            IndexMismatchError: no database there, a foreign/truncated/inconsistent file (the
+                message names it), or a different model hash or dimension.
+        """
+        manifest_path = manifest_path_for(path)
+        manifest = read_manifest(manifest_path)
+        dim = int(manifest["descriptor_dim"])
+        if expected_dim is not None and dim != expected_dim:
+            raise IndexMismatchError(
+                f"{manifest_path}: database holds {dim}-d descriptors, the model makes "
+                f"{expected_dim}-d ones"
+            )
+        stored_hash = manifest.get("model_onnx_sha256")
+        if expected_model_sha256 is not None and stored_hash != expected_model_sha256:
+            raise IndexMismatchError(
+                f"{manifest_path}: database was built with model sha256 {stored_hash}, but the "
+                f"model given has sha256 {expected_model_sha256}; rebuild the database with "
+                "this model (pnpgap index build) or use the model it was built with "
+                f"({manifest.get('model_path')})"
+            )
+        try:
+            spec = IndexSpec.from_dict(dict(manifest["index_spec"]))
+        except (TypeError, ValueError) as err:
+            raise IndexMismatchError(f"{manifest_path}: invalid index_spec ({err})") from err
+        database = cls(
+            dim,
+            spec=spec,
+            model_onnx_sha256=stored_hash,
+            model_path=manifest.get("model_path"),
+        )
+        payloads = {
+            key: read_data_file(manifest_path, manifest["files"], key)
+            for key in ("faiss", "ids", "metadata")
+        }
+        database._restore(manifest_path, manifest, payloads)
+        return database
+
+    def _restore(
+        self, manifest_path: Path, manifest: dict[str, Any], payloads: dict[str, bytes]
+    ) -> None:
+        faiss = _faiss()
+        count = int(manifest["count"])
+        files = manifest["files"]
+        faiss_path = manifest_path.parent / files["faiss"]["name"]
+        try:
+            index = faiss.deserialize_index(np.frombuffer(payloads["faiss"], dtype=np.uint8))
+        except RuntimeError as err:
+            raise IndexMismatchError(f"{faiss_path}: not a readable FAISS index ({err})") from err
+        if index.d != self._dim or index.metric_type != faiss.METRIC_INNER_PRODUCT:
+            raise IndexMismatchError(
+                f"{faiss_path}: FAISS index is {index.d}-d with metric {index.metric_type}, the "
+                f"manifest says {self._dim}-d inner product"
+            )
+        if index.ntotal != count:
+            raise IndexMismatchError(
+                f"{faiss_path}: holds {index.ntotal} descriptors, the manifest says {count}"
+            )
+        ids = parse_ids(manifest_path.parent / files["ids"]["name"], payloads["ids"], count)
+        poses, timestamps, segments = parse_metadata(
+            manifest_path.parent / files["metadata"]["name"], payloads["metadata"], count
+        )
+        self._index = index
+        self._ids = ids
+        self._rows = {scan_id: row for row, scan_id in enumerate(ids)}
+        self._columns = MetadataColumns(max(count, 1024))
+        self._columns.append(poses, timestamps, segments)
+        self._generation = int(manifest["generation"])
+        self.path = manifest_path.with_suffix(".faiss")

@@ -1,0 +1,201 @@
+"""ROS1 ``.bag`` and ROS2 bags (folder, ``.db3``, ``.mcap``): ``sensor_msgs/PointCloud2`` scans.
+
+Decoding follows the message's own layout (fields, offsets, datatypes, point_step, row_step,
+is_bigendian), so Velodyne, Ouster and Livox drivers all work. NaN rows are kept here; the
+contract's preprocessing removes them.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from ..errors import ScanFormatError
+
+__all__ = [
+    "BAG_SUFFIXES",
+    "POINTCLOUD2",
+    "BagInfo",
+    "decode_pointcloud2",
+    "inspect_bag",
+    "is_bag",
+    "iter_bag_scans",
+]
+
+logger = logging.getLogger(__name__)
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+BAG_SUFFIXES = (".bag", ".db3", ".mcap")
+# sensor_msgs/PointField datatype codes -> numpy scalar kind and size.
+_DATATYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+_INTENSITY_NAMES = ("intensity", "reflectivity", "i")
+
+
+@dataclass(frozen=True)
+class BagInfo:
+    """What a bag offers: the chosen PointCloud2 topic and its message count."""
+
+    path: Path
+    topic: str
+    count: int
+
+
+def is_bag(path: str | Path) -> bool:
+    """True for a ROS1 ``.bag``, a ROS2 ``.db3``/``.mcap`` file or a ROS2 bag folder."""
+    path = Path(path)
+    if path.is_dir():
+        return (path / "metadata.yaml").is_file()
+    return path.suffix.lower() in BAG_SUFFIXES
+
+
+def _open_reader(path: Path) -> Any:
+    try:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError as err:
+        raise ImportError("reading rosbags needs: pip install 'pnpgap[rosbag]'") from err
+    if not path.exists():
+        raise ScanFormatError(f"{path}: bag not found")
+    # ROS2 storage files may lack message definitions; Humble's are the common default.
+    return AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+
+
+def _bag_errors() -> tuple[type[BaseException], ...]:
+    from rosbags.highlevel import AnyReaderError
+
+    return (AnyReaderError, ValueError, KeyError, OSError)
+
+
+def _choose_topic(reader: Any, path: Path, topic: str | None) -> list[Any]:
+    clouds: dict[str, list[Any]] = {}
+    for connection in reader.connections:
+        if connection.msgtype == POINTCLOUD2:
+            clouds.setdefault(connection.topic, []).append(connection)
+    if topic is not None:
+        if topic not in clouds:
+            raise ScanFormatError(
+                f"{path}: no PointCloud2 topic {topic!r}; PointCloud2 topics in this bag: "
+                f"{sorted(clouds) or 'none'}"
+            )
+        return clouds[topic]
+    if len(clouds) == 1:
+        return next(iter(clouds.values()))
+    if not clouds:
+        found = sorted({f"{c.topic} ({c.msgtype})" for c in reader.connections})
+        raise ScanFormatError(
+            f"{path}: no {POINTCLOUD2} topic; topics in this bag: {found or 'none'}"
+        )
+    raise ScanFormatError(
+        f"{path}: several PointCloud2 topics {sorted(clouds)}; choose one with --topic / topic="
+    )
+
+
+def inspect_bag(path: str | Path, topic: str | None = None) -> BagInfo:
+    """Choose the PointCloud2 topic (auto when there is exactly one) and count its messages.
+
+    Raises:
+        ImportError: ``rosbags`` is not installed.
+        ScanFormatError: unreadable bag, or no/ambiguous/unknown PointCloud2 topic (the message
+            lists the topics).
+    """
+    path = Path(path)
+    reader = _open_reader(path)
+    try:
+        with reader:
+            connections = _choose_topic(reader, path, topic)
+            count = sum(int(c.msgcount) for c in connections)
+            return BagInfo(path=path, topic=connections[0].topic, count=count)
+    except _bag_errors() as err:
+        raise ScanFormatError(f"{path}: cannot read bag ({type(err).__name__}: {err})") from err
+
+
+def iter_bag_scans(
+    path: str | Path, topic: str | None = None
+) -> Iterator[tuple[int, npt.NDArray[np.float32]]]:
+    """Yield ``(stamp_ns, points)`` for every PointCloud2 message of one topic, in bag order.
+
+    Args:
+        path: ROS1 ``.bag``, ROS2 bag folder, ``.db3`` or ``.mcap`` file.
+        topic: the PointCloud2 topic; ``None`` picks the only one.
+
+    Yields:
+        stamp_ns: the message header stamp in nanoseconds (the bag's receive time if the header
+            stamp is zero); points: (N, 3) or (N, 4) float32 x, y, z[, intensity].
+
+    Raises:
+        ImportError: ``rosbags`` is not installed.
+        ScanFormatError: unreadable bag, topic problems, or a malformed PointCloud2.
+    """
+    path = Path(path)
+    reader = _open_reader(path)
+    try:
+        with reader:
+            connections = _choose_topic(reader, path, topic)
+            for index, (connection, bag_ns, raw) in enumerate(reader.messages(connections)):
+                msg = reader.deserialize(raw, connection.msgtype)
+                stamp = msg.header.stamp
+                stamp_ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+                source = f"{path}:{connection.topic}[{index}]"
+                yield (stamp_ns or int(bag_ns)), decode_pointcloud2(msg, source=source)
+    except _bag_errors() as err:
+        raise ScanFormatError(f"{path}: cannot read bag ({type(err).__name__}: {err})") from err
+
+
+def decode_pointcloud2(msg: Any, *, source: str = "PointCloud2") -> npt.NDArray[np.float32]:
+    """Decode a ``sensor_msgs/PointCloud2`` (any rosbags/rclpy-like object) to float32 points.
+
+    Returns:
+        (N, 3) or (N, 4) float32: x, y, z[, intensity]; N = height * width, NaN rows kept.
+
+    Raises:
+        ScanFormatError: missing x/y/z fields, unknown datatype, data shorter than stated.
+    """
+    fields = {field.name: field for field in msg.fields}
+    missing = [name for name in ("x", "y", "z") if name not in fields]
+    if missing:
+        raise ScanFormatError(f"{source}: PointCloud2 fields {sorted(fields)} lack {missing}")
+    extra = [name for name in _INTENSITY_NAMES if name in fields][:1]
+    height, width = int(msg.height), int(msg.width)
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    data = np.frombuffer(
+        bytes(msg.data) if not isinstance(msg.data, np.ndarray) else msg.data, np.uint8
+    )
+    if height * width == 0:
+        return np.zeros((0, 3 + len(extra)), dtype=np.float32)
+    if row_step < width * point_step or data.size < height * row_step:
+        raise ScanFormatError(
+            f"{source}: PointCloud2 data has {data.size} bytes, expected height {height} x "
+            f"row_step {row_step} (>= width {width} x point_step {point_step})"
+        )
+    order = ">" if msg.is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for name in ("x", "y", "z", *extra):
+        field = fields[name]
+        kind = _DATATYPES.get(int(field.datatype))
+        if kind is None:
+            raise ScanFormatError(
+                f"{source}: field {name!r} has unknown PointField datatype {field.datatype}"
+            )
+        if int(field.offset) + np.dtype(kind).itemsize > point_step:
+            raise ScanFormatError(
+                f"{source}: field {name!r} at offset {field.offset} overruns "
+                f"point_step {point_step}"
+            )
+        names.append(name)
+        formats.append(order + kind)
+        offsets.append(int(field.offset))
+    record = np.dtype(
+        {"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step}
+    )
+    # Rows may carry padding past width * point_step; cut each row before viewing records.
+    rows = data[: height * row_step].reshape(height, row_step)[:, : width * point_step]
+    records = np.ascontiguousarray(rows).view(record).reshape(-1)
+    return np.ascontiguousarray(
+        np.stack([records[name].astype(np.float32) for name in names], axis=1)
+    )

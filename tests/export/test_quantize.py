@@ -1,0 +1,104 @@
+"""int8 export: kept only when held-out Recall@1 stays within 1 point of fp32, else refused."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnx")
+pytest.importorskip("onnxruntime.quantization")
+
+from export.onnx_export import export_descriptor  # noqa: E402
+from export.quantize import quantize_int8  # noqa: E402
+from pnpgap_infer.contract import PreprocessConfig  # noqa: E402
+from pnpgap_infer.errors import ModelContractError  # noqa: E402
+from pnpgap_infer.meta import read_model_meta  # noqa: E402
+from pnpgap_infer.runtime import DescriptorModel  # noqa: E402
+from training.models.pgap_net import PGAPNet  # noqa: E402
+
+NUM_POINTS = 256
+
+
+def _corridor(root: Path, length: int = 12, seed: int = 0) -> Path:
+    """Out and back along a corridor of random 'trees' (folder format: scans/ + positions)."""
+    rng = np.random.default_rng(seed)
+    world = rng.uniform([-15, -10, 0], [30, 10, 3], size=(3000, 3))
+    xs = np.concatenate([np.arange(length), np.arange(length)[::-1]]).astype(float)
+    positions = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], 1)
+    (root / "scans").mkdir(parents=True)
+    for index, position in enumerate(positions):
+        near = world[np.linalg.norm(world[:, :2] - position[:2], axis=1) < 10.0] - position
+        scan = near + 0.02 * rng.standard_normal(near.shape)
+        np.save(root / "scans" / f"{index:06d}.npy", scan.astype(np.float32))
+    np.savetxt(root / "positions.txt", positions, fmt="%.3f")
+    np.savetxt(root / "segments.txt", (xs >= length / 2).astype(int), fmt="%d")
+    (root / "synth_info.json").write_text(json.dumps({"eval_window_frames": 4}))
+    return root
+
+
+@pytest.fixture(scope="module")
+def fp32_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    folder = tmp_path_factory.mktemp("q")
+    return export_descriptor(
+        PGAPNet().eval(),
+        folder / "model.onnx",
+        preprocess=PreprocessConfig(num_points=NUM_POINTS, min_points=16),
+        model_kind="pgap",
+        slc_trained=False,
+    )
+
+
+def test_int8_kept_with_recall_report(fp32_model: Path, tmp_path: Path) -> None:
+    sequence = _corridor(tmp_path / "held_out")
+    report = quantize_int8(fp32_model, sequence, tmp_path / "model.int8.onnx")
+    assert report.path.is_file()
+    assert report.num_queries > 0
+    assert report.drop_pp <= 1.0
+    assert report.drop_pp == pytest.approx(
+        (report.recall_at_1_fp32 - report.recall_at_1_int8) * 100
+    )
+    meta = read_model_meta(report.path)
+    assert meta.precision == "int8"
+    assert meta.extra["recall_at_1_int8"] == report.recall_at_1_int8
+    assert meta.extra["quantized_from_onnx_sha256"] == read_model_meta(fp32_model).onnx_sha256
+    int8 = DescriptorModel.from_files(report.path, threads=1)
+    fp32 = DescriptorModel.from_files(fp32_model, threads=1)
+    scans = (np.random.default_rng(1).standard_normal((2, NUM_POINTS, 3)) * 5).astype(np.float32)
+    cosine = (int8.embed(scans) * fp32.embed(scans)).sum(axis=1)
+    assert np.all(cosine > 0.99)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "held_out",
+        "model.int8.json",
+        "model.int8.onnx",
+    ]
+
+
+def test_int8_refused_when_recall_drops(
+    fp32_model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import pnpgap_infer.evaluation.runner as runner
+
+    def fake_evaluate(sequence: object, embedder: object, *, descriptors: object) -> object:
+        is_int8 = "int8" in str(getattr(embedder, "name", ""))
+        return SimpleNamespace(recall_at_1=0.80 if is_int8 else 0.90, num_counted=10)
+
+    monkeypatch.setattr(runner, "evaluate_sequence", fake_evaluate)
+    sequence = _corridor(tmp_path / "held_out")
+    out = tmp_path / "model.int8.onnx"
+    with pytest.raises(ModelContractError, match=r"10\.00 points below fp32"):
+        quantize_int8(fp32_model, sequence, out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["held_out"]
+
+
+def test_int8_rejects_bad_arguments(fp32_model: Path, tmp_path: Path) -> None:
+    sequence = _corridor(tmp_path / "held_out")
+    with pytest.raises(ValueError, match=r"new \.onnx path"):
+        quantize_int8(fp32_model, sequence, fp32_model)
+    with pytest.raises(ValueError, match="max_drop_pp"):
+        quantize_int8(fp32_model, sequence, max_drop_pp=-1.0)

@@ -1,0 +1,76 @@
+"""Training config: presets, YAML files (unknown keys are errors naming key and file), overrides."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+
+from training.config import (
+    PRESETS,
+    ConfigError,
+    ExperimentConfig,
+    config_from_dict,
+    config_to_yaml,
+    load_config,
+    save_config,
+)
+
+
+def test_defaults_are_the_paper_settings() -> None:
+    config = load_config(preset="paper")
+    assert config.train.lr == 1e-4 and config.train.weight_decay == 5e-4
+    assert config.train.epochs == 200 and config.loss.margin == 0.5 and config.loss.alpha == 0.5
+    assert config.loss.num_negatives == 20 and config.data.num_points == 10_000
+    assert config.model.local_dim == 16 and config.model.descriptor_dim == 256
+    assert config.model.slc and config.train.select_on == "val"
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_resolves(name: str) -> None:
+    assert isinstance(load_config(preset=name), ExperimentConfig)
+
+
+def test_yaml_then_overrides(tmp_path: Path) -> None:
+    path = tmp_path / "run.yaml"
+    path.write_text("train:\n  lr: 3.0e-4\n  epochs: 5\ndata:\n  train: [a, b]\n  root: /data\n")
+    config = load_config(path, preset="cpu-small", overrides=["train.epochs=7", "model.slc=false"])
+    assert config.train.lr == 3e-4 and config.train.epochs == 7 and not config.model.slc
+    assert config.data.num_points == PRESETS["cpu-small"]["data"]["num_points"]
+    assert config.data.sequence_paths("train") == [Path("/data/a"), Path("/data/b")]
+    assert load_config(overrides=["train.lr=3e-4"]).train.lr == 3e-4  # YAML 1.1 reads a string
+
+
+def test_unknown_key_names_key_and_file(tmp_path: Path) -> None:
+    path = tmp_path / "bad.yaml"
+    path.write_text("train:\n  learning_rate: 0.1\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert "train.learning_rate" in str(info.value) and str(path) in str(info.value)
+    path.write_text("optimiser:\n  lr: 0.1\n")
+    with pytest.raises(ConfigError, match="unknown section 'optimiser'") as info:
+        load_config(path)
+    assert str(path) in str(info.value)
+
+
+def test_bad_values_and_overrides() -> None:
+    with pytest.raises(ConfigError, match=r"train\.lrr"):
+        load_config(overrides=["train.lrr=1"])
+    with pytest.raises(ConfigError, match="expected a number"):
+        load_config(overrides=["train.lr=fast"])
+    with pytest.raises(ConfigError, match="choose one of continuous, authors, none"):
+        load_config(overrides=["data.rotation=random"])
+    with pytest.raises(ConfigError, match=r"section\.key=value"):
+        load_config(overrides=["epochs=3"])
+    with pytest.raises(ConfigError, match="unknown preset"):
+        load_config(preset="huge")
+
+
+def test_saved_yaml_reloads_identically(tmp_path: Path) -> None:
+    config = load_config(preset="ci-tiny", overrides=["data.train=[x]", "train.threads=2"])
+    path = save_config(config, tmp_path / "config.yaml")
+    assert load_config(path) == config
+    assert config_from_dict(config.to_dict()) == config
+    assert "num_points: 128" in config_to_yaml(config)

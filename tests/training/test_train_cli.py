@@ -1,0 +1,63 @@
+"""``pnpgap train`` through typer's CliRunner: config printing, errors, a tiny run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+
+import yaml
+from typer.testing import CliRunner
+
+from pnpgap_infer.cli import app
+
+runner = CliRunner()
+
+
+def test_print_config_applies_options(tmp_path: Path) -> None:
+    result = runner.invoke(
+        app,
+        [
+            "train", "--preset", "cpu-small", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
+            "--no-slc", "--epochs", "3", "--set", "train.lr=2e-4", "--print-config",
+        ],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    printed = yaml.safe_load(result.stdout)
+    assert printed["data"]["train"] == [str(tmp_path)] and printed["model"]["slc"] is False
+    assert printed["train"]["epochs"] == 3 and printed["train"]["lr"] == 2e-4
+    assert printed["train"]["out_dir"] == str(tmp_path / "o")
+
+
+def test_unknown_key_in_file_is_one_line_error(tmp_path: Path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text("model:\n  width: 3\n")
+    result = runner.invoke(app, ["train", "--config", str(path), "--print-config"])
+    assert result.exit_code == 1
+    assert "model.width" in result.output and str(path) in result.output.replace("\n", "")
+
+
+def test_cli_trains(tiny_sequences: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    result = runner.invoke(
+        app,
+        [
+            "train", "--preset", "ci-tiny", "--data", str(tiny_sequences["train"]),
+            "--val", str(tiny_sequences["val"]), "--out", str(out), "--epochs", "1",
+            "--set", "train.eval_window_frames=20",
+        ],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert (out / "best.pt").is_file() and (out / "config.yaml").is_file()
+    assert "val Recall@1 best" in result.output
+
+
+def test_missing_torch_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "torch", None)  # makes `import torch` fail
+    result = runner.invoke(app, ["train", "--print-config"])
+    assert result.exit_code == 1
+    assert "pip install" in result.output and "pnpgap[train]" in result.output

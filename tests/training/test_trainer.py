@@ -1,0 +1,92 @@
+"""End-to-end training on tiny synthetic sequences: learning, checkpoints, resume, flags."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from training.checkpoint import load_checkpoint  # noqa: E402
+from training.config import ConfigError, ExperimentConfig, load_config  # noqa: E402
+from training.trainer import train  # noqa: E402
+
+
+def _config(seqs: dict[str, Path], out: Path, *extra: str) -> ExperimentConfig:
+    return load_config(
+        preset="ci-tiny",
+        overrides=[
+            f"data.train=[{seqs['train']}]",
+            f"data.val=[{seqs['val']}]",
+            f"data.cache_dir={out.parent / 'cache'}",
+            f"train.out_dir={out}",
+            "train.eval_window_frames=20",
+            *extra,
+        ],
+    )
+
+
+def test_training_raises_val_recall(tiny_sequences: dict[str, Path], tmp_path: Path) -> None:
+    config = _config(
+        tiny_sequences,
+        tmp_path / "run",
+        "train.epochs=8",
+        "train.max_steps_per_epoch=12",
+        "train.batch_tuples=8",
+        "data.rotation=authors",
+    )
+    result = train(config)
+    assert result.initial_val_recall_at_1 is not None and result.best_val_recall_at_1 is not None
+    # Half the revisits are seen rotated by 180 degrees: an untrained network misses nearly all.
+    assert result.initial_val_recall_at_1 < 0.1
+    assert result.best_val_recall_at_1 > result.initial_val_recall_at_1 + 0.2
+    assert len(result.history) == 8 and result.num_classes == 2
+    rows = [
+        json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert [r["epoch"] for r in rows] == list(range(8))
+    assert (tmp_path / "run" / "metrics.csv").read_text().startswith("epoch,")
+    assert load_config(result.config_path) == config
+    best = load_checkpoint(result.best_checkpoint)
+    assert best.epoch == result.best_epoch and best.slc and best.num_segments == 2
+    assert best.metrics["val_recall_at_1"] == pytest.approx(result.best_val_recall_at_1)
+    assert best.preprocess.num_points == 128 and best.train_config == config.to_dict()
+    assert load_checkpoint(result.last_checkpoint).optimizer_state is not None
+
+
+def test_resume_continues_and_no_slc(tiny_sequences: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    first = train(_config(tiny_sequences, out, "train.epochs=1", "model.slc=false"))
+    assert len(first.history) == 1 and "segment_loss" not in first.history[0]
+    assert load_checkpoint(first.last_checkpoint).model.slc_head is None
+    with pytest.raises(ConfigError, match="--resume"):
+        train(_config(tiny_sequences, out, "train.epochs=2", "model.slc=false"))
+    resumed = train(_config(tiny_sequences, out, "train.epochs=2", "model.slc=false"), resume=True)
+    assert [row["epoch"] for row in resumed.history] == [0, 1]
+    assert load_checkpoint(resumed.last_checkpoint).epoch == 1
+    with pytest.raises(ConfigError, match="differs"):  # a different model cannot resume it
+        train(_config(tiny_sequences, out, "train.epochs=3"), resume=True)
+
+
+def test_validation_must_not_be_the_test_sequence(
+    tiny_sequences: dict[str, Path], tmp_path: Path
+) -> None:
+    config = _config(tiny_sequences, tmp_path / "run", f"data.test=[{tiny_sequences['val']}]")
+    with pytest.raises(ConfigError, match="also test"):
+        train(config)
+    authors = _config(
+        tiny_sequences,
+        tmp_path / "run2",
+        f"data.test=[{tiny_sequences['val']}]",
+        "data.val=[]",
+        "train.select_on=test",
+        "train.epochs=1",
+    )
+    assert train(authors).best_checkpoint is not None  # selected on the test sequence, explicitly
+
+
+def test_no_training_data_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="--data"):
+        train(load_config(preset="ci-tiny", overrides=[f"train.out_dir={tmp_path}"]))
