@@ -88,6 +88,7 @@ from . import export as _export  # noqa: E402,F401
 from . import runtime_cmds as _runtime_cmds  # noqa: E402,F401
 from . import synth as _synth  # noqa: E402,F401
 from . import train as _train  # noqa: E402,F401
+
 # --- end of command registrations ---
 
 
