@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 import typer
 
 from . import app
+from ._torch_side import import_torch_side
 
 if TYPE_CHECKING:
     from ..evaluation.runner import Embedder
@@ -63,11 +64,9 @@ def _load_embedder(path: Path, name: str, *, device: str, threads: int | None) -
 
     if path.suffix == ".onnx":
         return onnx_embedder(path, name=name, threads=threads)
-    try:
-        from training.evaluate import checkpoint_embedder
-    except ImportError as err:
-        raise ImportError(f"{path}: checkpoints need torch: pip install 'pnpgap[train]'") from err
-    return checkpoint_embedder(path, name=name, device=device)
+    evaluate = import_torch_side("training.evaluate", what=f"{path}: a torch checkpoint")
+    embedder: Embedder = evaluate.checkpoint_embedder(path, name=name, device=device)
+    return embedder
 
 
 def _unique_names(paths: list[Path]) -> list[str]:

@@ -12,11 +12,11 @@ from pathlib import Path
 import typer
 
 from . import app
+from ._torch_side import EXPORT_HINT, import_torch_side
 
 logger = logging.getLogger(__name__)
 
 _PRECISIONS = ("fp32", "int8")
-EXPORT_EXTRA_HINT = "pnpgap export needs torch and onnx: pip install 'pnpgap[export]'"
 
 
 def _check_precision(value: str) -> str:
@@ -113,22 +113,16 @@ def export_command(
         raise typer.BadParameter(
             "--held-out/--calibration only apply to --precision int8", param_hint="--held-out"
         )
-    try:
-        import torch  # noqa: F401
-
-        from export.onnx_export import export_checkpoint
-    except ImportError as err:
-        raise ImportError(EXPORT_EXTRA_HINT) from err
+    onnx_export = import_torch_side("export.onnx_export", what="pnpgap export", hint=EXPORT_HINT)
 
     from ..meta import read_model_meta
 
     fp32_path, int8_path = _paths(checkpoint, output, precision)
-    out_path = export_checkpoint(checkpoint, fp32_path)
+    out_path = onnx_export.export_checkpoint(checkpoint, fp32_path)
     rows: list[tuple[str, str]] = []
     if int8_path is not None and held_out is not None:
-        from export.quantize import quantize_int8
-
-        report = quantize_int8(out_path, held_out, int8_path, calibration=calibration)
+        quantize = import_torch_side("export.quantize", what="pnpgap export", hint=EXPORT_HINT)
+        report = quantize.quantize_int8(out_path, held_out, int8_path, calibration=calibration)
         rows += [
             ("fp32 reference", str(out_path)),
             (

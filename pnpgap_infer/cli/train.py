@@ -13,10 +13,10 @@ from typing import Any
 import typer
 
 from . import app
+from ._torch_side import import_torch_side
 
 logger = logging.getLogger(__name__)
 
-_INSTALL_HINT = "training needs torch: pip install torch==2.13.0 && pip install 'pnpgap[train]'"
 _EXAMPLES = """
 Examples:
 
@@ -80,12 +80,8 @@ def train_command(
     ),
 ) -> None:
     """Train a descriptor network; writes best.pt, last.pt, config.yaml and metrics beside them."""
-    try:
-        import torch  # noqa: F401
-    except ImportError as err:
-        raise ImportError(_INSTALL_HINT) from err
-    from training.config import config_to_yaml, load_config
-    from training.trainer import setup_distributed, teardown_distributed, train
+    config_module = import_torch_side("training.config", what="pnpgap train")
+    trainer = import_torch_side("training.trainer", what="pnpgap train")
 
     cli_sets = list(overrides)
     # Options are applied as --set overrides after the YAML file, so they win over it.
@@ -104,22 +100,21 @@ def train_command(
         extra.append(f"train.epochs={epochs}")
     if no_slc:
         extra.append("model.slc=false")
-    resolved = load_config(config, preset=preset, overrides=[*extra, *cli_sets])
+    resolved = config_module.load_config(config, preset=preset, overrides=[*extra, *cli_sets])
     if print_config:
-        typer.echo(config_to_yaml(resolved), nl=False)
+        typer.echo(config_module.config_to_yaml(resolved), nl=False)
         return
     _install_logging()
-    distributed = setup_distributed(resolved.train.device)
+    distributed = trainer.setup_distributed(resolved.train.device)
     main_process = True
     try:
         if distributed:
-            import torch.distributed as dist
-
+            dist = import_torch_side("torch.distributed", what="pnpgap train")
             main_process = dist.get_rank() == 0
-        result = train(resolved, resume=resume)
+        result = trainer.train(resolved, resume=resume)
     finally:
         if distributed:
-            teardown_distributed()
+            trainer.teardown_distributed()
     if main_process:
         _print_summary(result)
 
