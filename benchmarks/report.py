@@ -12,13 +12,14 @@ import logging
 import os
 import platform
 import statistics
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
+
+from pnpgap_infer.atomic import write_text_atomic
 
 __all__ = [
     "Table",
@@ -215,17 +216,8 @@ def render_markdown(title: str, machine: dict[str, Any], tables: Sequence[Table]
 
 
 def write_text(path: str | Path, text: str) -> Path:
-    """Atomic write: a temp file in the same folder, then ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Atomic write (see :mod:`pnpgap_infer.atomic`)."""
+    path = write_text_atomic(path, text)
     logger.info("wrote %s", path)
     return path
 

@@ -20,9 +20,10 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from .atomic import write_bytes_atomic
 from .errors import DatasetError
 from .ground_truth import EvalGroundTruth, TrainingTuples
-from .safe_pickle import load_restricted_pickle, write_bytes_atomic, write_pickle_atomic
+from .safe_pickle import load_restricted_pickle, write_pickle_atomic
 
 __all__ = [
     "EVAL_GT_FILE",

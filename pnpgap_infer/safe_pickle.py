@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import io
 import logging
-import os
 import pickle
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .atomic import write_bytes_atomic
 from .errors import DatasetError
 
 __all__ = ["PICKLE_PROTOCOL", "load_restricted_pickle", "write_pickle_atomic"]
@@ -130,21 +129,6 @@ def dumps_numpy1(obj: object) -> bytes:
     buffer = io.BytesIO()
     _Numpy1Pickler(buffer, protocol=PICKLE_PROTOCOL).dump(obj)
     return buffer.getvalue()
-
-
-def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def write_pickle_atomic(path: str | Path, obj: object) -> Path:

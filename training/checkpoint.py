@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
 import pickle
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -27,6 +25,7 @@ from typing import Any
 import torch
 
 from pnpgap_infer import __version__
+from pnpgap_infer.atomic import atomic_path
 from pnpgap_infer.contract import NUM_POINTS, PreprocessConfig
 from pnpgap_infer.errors import ModelFileError
 
@@ -198,17 +197,8 @@ def save_checkpoint(
         "metrics": _plain(metrics),
         "train_config": _plain(train_config),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as temp:
+        torch.save(payload, temp)
     logger.debug("saved checkpoint %s (epoch %d)", path, epoch)
     return path
 

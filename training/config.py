@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pnpgap_infer.atomic import write_text_atomic
 from pnpgap_infer.contract import DESCRIPTOR_DIM, NUM_POINTS, PreprocessConfig
 from pnpgap_infer.errors import PnpgapError
 
@@ -461,20 +462,7 @@ def config_to_yaml(config: ExperimentConfig) -> str:
 
 def save_config(config: ExperimentConfig, path: str | Path) -> Path:
     """Write ``config.yaml`` atomically."""
-    import os
-    import tempfile
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(config_to_yaml(config))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_text_atomic(path, config_to_yaml(config))
 
 
 def config_from_dict(values: Mapping[str, Any], source: str = "dict") -> ExperimentConfig:

@@ -23,8 +23,6 @@ import io
 import json
 import logging
 import math
-import os
-import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -38,6 +36,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DistributedSampler
 
+from pnpgap_infer.atomic import write_text_atomic
 from pnpgap_infer.errors import ModelFileError
 from pnpgap_infer.mining import select_eval_queries
 from pnpgap_infer.sequences import SequenceData, list_sequences, load_sequence
@@ -281,20 +280,9 @@ def _epoch_batches(
     return batches[:max_steps] if max_steps is not None else batches
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _write_metrics(out_dir: Path, history: Sequence[dict[str, Any]]) -> None:
     """Rewrite metrics.jsonl and metrics.csv from the whole history (consistent after resume)."""
-    _write_text_atomic(
+    write_text_atomic(
         out_dir / METRICS_JSONL, "".join(json.dumps(row, sort_keys=True) + "\n" for row in history)
     )
     columns: list[str] = []
@@ -304,7 +292,7 @@ def _write_metrics(out_dir: Path, history: Sequence[dict[str, Any]]) -> None:
     writer = csv.DictWriter(buffer, fieldnames=columns, lineterminator="\n")
     writer.writeheader()
     writer.writerows(history)
-    _write_text_atomic(out_dir / METRICS_CSV, buffer.getvalue())
+    write_text_atomic(out_dir / METRICS_CSV, buffer.getvalue())
 
 
 def _read_history(out_dir: Path, last_epoch: int) -> list[dict[str, Any]]:

@@ -7,8 +7,6 @@ with the non-interactive Agg backend, so plotting works on headless robots and C
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -16,6 +14,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from ..atomic import atomic_path
 from .protocol import RetrievalResult
 
 __all__ = ["plot_recall_curves", "plot_segment_recall", "plot_trajectory_matches"]
@@ -40,15 +39,8 @@ def _pyplot() -> Any:
 def _save(figure: Any, path: str | Path) -> Path:
     """Write the figure as PNG atomically (temp file in the same folder, then rename)."""
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp_name = tempfile.mkstemp(suffix=".png", dir=target.parent, prefix=".tmp-")
-    os.close(handle)
-    try:
-        figure.savefig(temp_name, format="png", dpi=120, bbox_inches="tight")
-        os.replace(temp_name, target)
-    finally:
-        if os.path.exists(temp_name):
-            os.unlink(temp_name)
+    with atomic_path(target, suffix=".png") as temp:
+        figure.savefig(temp, format="png", dpi=120, bbox_inches="tight")
     logger.debug("wrote %s", target)
     return target
 

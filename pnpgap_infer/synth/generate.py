@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from ..atomic import write_bytes_atomic
 from ..ground_truth import EvalGroundTruth, TrainingTuples
 from ..layout import (
     EVAL_GT_FILE,
@@ -34,7 +35,6 @@ from ..layout import (
     write_training_tuples,
 )
 from ..progress import track
-from ..safe_pickle import write_bytes_atomic
 from ..sequences import SYNTH_INFO_FILE
 from .lidar import LidarModel, simulate_scan
 from .presets import PRESETS
