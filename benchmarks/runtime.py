@@ -74,6 +74,9 @@ class RuntimeConfig:
         database_size: places in the database the end-to-end query searches.
         raw_points: points in the synthetic raw scan file read by the end-to-end loop.
         seed: seed of the random inputs.
+        extra_onnx: already exported models (e.g. a trained model and its recall-checked int8
+            variant from ``pnpgap export --precision int8``) timed on the same batch, so
+            reduced precision is compared side by side with fp32 in one run.
     """
 
     batch: int = 20
@@ -90,6 +93,7 @@ class RuntimeConfig:
     database_size: int = 1000
     raw_points: int = 120_000
     seed: int = 0
+    extra_onnx: tuple[Path, ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("batch", "points", "repeats", "e2e_repeats", "database_size", "raw_points"):
@@ -186,6 +190,22 @@ def _time_onnx(
     return time_call(lambda: runtime.embed(batch), repeats=config.repeats, warmup=config.warmup)
 
 
+def _time_extra_onnx(
+    config: RuntimeConfig, batch: npt.NDArray[np.float32], params: int
+) -> list[dict[str, Any]]:
+    """Rows for the already exported models of ``config.extra_onnx`` (label from their sidecar)."""
+    from pnpgap_infer.meta import read_model_meta
+
+    rows = []
+    workers = config.threads or 1
+    for path in config.extra_onnx:
+        meta = read_model_meta(path)
+        label = f"onnxruntime {meta.precision} {path.name} (threads=1, workers={workers})"
+        timing = _time_onnx(path, batch, config, workers)
+        rows.append(_row("pgap", label, "cpu", params, timing))
+    return rows
+
+
 def _end_to_end(model_path: Path, folder: Path, config: RuntimeConfig) -> dict[str, Any]:
     """Per-scan latency of the deployable loop, one step at a time on the same scan file."""
     from pnpgap_infer.io import read_scan
@@ -269,13 +289,19 @@ def run_runtime(config: RuntimeConfig, *, show_progress: bool = False) -> dict[s
                 rows.append(_row("pgap", label, "cpu", _param_count(pgap_model), timing))
             if config.end_to_end:
                 e2e = _end_to_end(model_path, folder, config)
+        if pgap_model is not None:
+            rows += _time_extra_onnx(config, batch, _param_count(pgap_model))
     base = rows[0]["time"]["median_ms"]
     for row in rows:
         row["ratio_to_pnpgap_torch"] = row["time"]["median_ms"] / base
     result: dict[str, Any] = {
         "benchmark": "runtime",
         "machine": machine_info(config.threads, config.device),
-        "config": {**asdict(config), "models": list(config.models)},
+        "config": {
+            **asdict(config),
+            "models": list(config.models),
+            "extra_onnx": [str(path) for path in config.extra_onnx],
+        },
         "models": rows,
         "end_to_end": e2e,
         "targets": _targets(rows),

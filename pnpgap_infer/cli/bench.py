@@ -105,6 +105,13 @@ def runtime(
     database_size: int = typer.Option(
         1000, "--database-size", min=1, help="Places searched by the end-to-end query."
     ),
+    extra_onnx: list[Path] | None = typer.Option(
+        None,
+        "--onnx-model",
+        exists=True,
+        dir_okay=False,
+        help="Also time this exported model (e.g. model.int8.onnx); repeatable.",
+    ),
 ) -> None:
     """Parameters and time per batch of every model, side by side (the paper's runtime table).
 
@@ -115,6 +122,8 @@ def runtime(
         pnpgap bench runtime --models pgap,pointnetvlad --repeats 50
 
         pnpgap bench runtime --repeats 1 --heavy-repeats 1 --points 256 --batch 2
+
+        pnpgap bench runtime --models pgap --onnx-model model.onnx --onnx-model model.int8.onnx
     """
     try:
         from benchmarks.runtime import RuntimeConfig, run_runtime
@@ -134,6 +143,7 @@ def runtime(
             end_to_end=end_to_end,
             e2e_repeats=e2e_repeats,
             database_size=database_size,
+            extra_onnx=tuple(extra_onnx or ()),
         )
         result = run_runtime(config, show_progress=True)
     except ValueError as err:
