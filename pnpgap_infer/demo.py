@@ -88,6 +88,7 @@ def run_demo(
     seed: int = DEMO_SEED,
     rows: int = 3,
     revisits: int = 3,
+    azimuth_steps: int = 1800,
     model: str | Path | None = None,
     threads: int | None = None,
     plots: bool = True,
@@ -97,7 +98,8 @@ def run_demo(
 
     Args:
         out_dir: folder for the sequence, the database and the PNGs (created).
-        preset, seed, rows, revisits: the synthetic field (see ``pnpgap synth``).
+        preset, seed, rows, revisits, azimuth_steps: the synthetic field and sensor (see
+            ``pnpgap synth``; fewer azimuth steps make a quick, coarser field).
         model: an exported ``model.onnx``; ``None`` uses the shipped default model.
         threads: onnxruntime intra-op threads.
         plots: write the trajectory and recall@k PNGs (needs matplotlib).
@@ -106,9 +108,13 @@ def run_demo(
     Returns:
         The measured :class:`DemoResult`.
     """
+    # Load the model first: a bad model path fails before minutes of synthesis.
+    recognizer = PlaceRecognizer(model, threads=threads)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    config = SynthConfig(preset=preset, seed=seed, rows=rows, revisits=revisits)
+    config = SynthConfig(
+        preset=preset, seed=seed, rows=rows, revisits=revisits, azimuth_steps=azimuth_steps
+    )
     sequence_dir = out_dir / config.default_name
     generate_sequence(sequence_dir, config, show_progress=show_progress)
     sequence = load_sequence(sequence_dir)
@@ -119,7 +125,6 @@ def run_demo(
     is_query = np.zeros(len(sequence), dtype=bool)
     is_query[queries.anchors] = True
 
-    recognizer = PlaceRecognizer(model, threads=threads)
     preprocess = recognizer.model.preprocess
     descriptors = np.empty((len(sequence), recognizer.descriptor_dim), dtype=np.float32)
     online_top1: dict[int, int] = {}

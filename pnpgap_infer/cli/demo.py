@@ -29,6 +29,9 @@ def demo(
     seed: int = typer.Option(2026, "--seed", min=0, help="Field seed (not used in training)."),
     rows: int = typer.Option(3, "--rows", min=1, max=12, help="Driven rows."),
     revisits: int = typer.Option(3, "--revisits", min=1, max=20, help="Passes per row."),
+    azimuth_steps: int = typer.Option(
+        1800, "--azimuth-steps", min=8, max=4000, help="LiDAR columns per sweep (quick: 360)."
+    ),
     model: Path | None = typer.Option(
         None, "--model", dir_okay=False, help="model.onnx (default: the shipped model)."
     ),
@@ -55,6 +58,7 @@ def demo(
         seed=seed,
         rows=rows,
         revisits=revisits,
+        azimuth_steps=azimuth_steps,
         model=model,
         threads=threads,
         plots=plots,
