@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pnpgap_infer import __version__
+from pnpgap_infer.atomic import publish_mode
 from pnpgap_infer.contract import INPUT_NAME, ONNX_OPSET, OUTPUT_NAME, PreprocessConfig
 from pnpgap_infer.errors import ModelContractError
 from pnpgap_infer.meta import PRECISIONS, ModelMeta, file_sha256, write_model_meta
@@ -293,6 +294,7 @@ def export_descriptor(
         _trace_to_onnx(module, temp_path, opset)
         _finish_graph(temp_path, descriptor_dim, facts)
         parity = verify_export(reference, temp_path, num_points=preprocess.num_points)
+        publish_mode(temp_path)
         os.replace(temp_path, out_path)
     except BaseException:
         temp_path.unlink(missing_ok=True)

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from pnpgap_infer.atomic import publish_mode
 from pnpgap_infer.contract import INPUT_NAME
 from pnpgap_infer.errors import DatasetError, ModelContractError
 from pnpgap_infer.meta import (
@@ -203,6 +204,7 @@ def quantize_int8(
                 "max_abs_error_vs_fp32": max_abs,
             },
         )
+        publish_mode(temp)
         os.replace(temp, target)
         meta_path_for(temp).unlink(missing_ok=True)
         write_model_meta(final_meta, target)

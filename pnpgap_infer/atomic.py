@@ -13,7 +13,18 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_path", "write_bytes_atomic", "write_text_atomic"]
+__all__ = ["atomic_path", "publish_mode", "write_bytes_atomic", "write_text_atomic"]
+
+
+def publish_mode(path: str | Path) -> None:
+    """Give a temporary file the permissions a plain ``open()`` would (0666 minus the umask).
+
+    ``tempfile.mkstemp`` creates files readable by their owner only; a model, database or
+    figure must stay readable by the robot's other users and services once renamed.
+    """
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
 
 
 @contextmanager
@@ -34,6 +45,7 @@ def atomic_path(path: str | Path, *, suffix: str = ".tmp") -> Iterator[Path]:
         yield temp
         with open(temp, "rb") as written:
             os.fsync(written.fileno())
+        publish_mode(temp)
         os.replace(temp, target)
     finally:
         temp.unlink(missing_ok=True)

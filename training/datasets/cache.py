@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from pnpgap_infer.atomic import publish_mode
 from pnpgap_infer.contract import PreprocessConfig
 from pnpgap_infer.errors import DatasetError
 from pnpgap_infer.preprocess import preprocess_scan
@@ -153,6 +154,7 @@ def build_scan_cache(
                 )
         array.flush()
         del array
+        publish_mode(tmp_name)
         os.replace(tmp_name, path)
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
