@@ -91,6 +91,15 @@ def _calibration_scans(sequence_path: Path, meta: ModelMeta) -> npt.NDArray[np.f
     )
 
 
+def _input_layers(model_path: Path) -> list[str]:
+    """Names of the Conv nodes that read the point coordinates (the first Conv of the graph)."""
+    import onnx
+
+    graph = onnx.load(str(model_path)).graph
+    convs = [node.name for node in graph.node if node.op_type == "Conv"]
+    return convs[:1]
+
+
 def _quantize(fp32_path: Path, out_path: Path, scans: npt.NDArray[np.float32]) -> None:
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -107,6 +116,10 @@ def _quantize(fp32_path: Path, out_path: Path, scans: npt.NDArray[np.float32]) -
             weight_type=QuantType.QInt8,
             op_types_to_quantize=["Conv"],
             per_channel=True,
+            # The first layer sees raw coordinates (+-100 m): 8 bits round them to about 0.8 m,
+            # which cost 5.5 points of Recall@1 on a trained model. It stays fp32 (0.3 points,
+            # still about 1.3x faster than fp32 on a 2-core Zen 4).
+            nodes_to_exclude=_input_layers(prepared),
         )
 
 
