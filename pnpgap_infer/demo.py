@@ -156,7 +156,6 @@ def run_demo(
         recognizer.add(
             descriptor,
             pose=sequence.positions[i],
-            timestamp=float(i),
             scan_id=path.name,
             segment=int(sequence.segments[i]),
         )
