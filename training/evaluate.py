@@ -24,7 +24,7 @@ from pnpgap_infer.evaluation.report import METRICS, mean_over_folds
 from pnpgap_infer.evaluation.runner import (
     Embedder,
     evaluate_folds,
-    evaluate_sequence,
+    evaluate_runs,
     expand_sequences,
 )
 from pnpgap_infer.sequences import SequenceData, load_sequence
@@ -156,17 +156,14 @@ def evaluate_cross_domain(
     embedder = checkpoint_embedder(checkpoint, name=name, device=device)
     loaded = [s for s in sequences if isinstance(s, SequenceData)]
     loaded += expand_sequences([s for s in sequences if not isinstance(s, SequenceData)])
-    results = {
-        seq.name: evaluate_sequence(
-            seq,
-            embedder,
-            window_frames=window_frames,
-            radius_m=radius_m,
-            top_k=top_k,
-            use_segments=use_segments,
-            batch_size=batch_size,
-            show_progress=show_progress,
-        )
-        for seq in loaded
-    }
-    return FoldResults(name=embedder.name, results=results)
+    results = evaluate_runs(
+        [embedder],
+        loaded,
+        window_frames=window_frames,
+        radius_m=radius_m,
+        top_k=top_k,
+        use_segments=use_segments,
+        batch_size=batch_size,
+        show_progress=show_progress,
+    )
+    return FoldResults(name=embedder.name, results=results[embedder.name])
