@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,3 +37,38 @@ def synthetic_points() -> npt.NDArray[np.float32]:
         [wall_x, np.where(rng.random(2000) < 0.5, -3.0, 3.0), rng.uniform(-0.7, 2.0, 2000)], 1
     )
     return np.concatenate([ground, walls]).astype(np.float32)
+
+
+def write_corridor(
+    root: Path,
+    *,
+    length: int = 20,
+    seed: int = 0,
+    window: int = 5,
+    world_points: int = 5000,
+    radius_m: float = 12.0,
+) -> Path:
+    """A generic-folder sequence: out and back along a corridor in a random 'orchard' of points.
+
+    ``scans/*.npy`` + ``positions.txt`` + ``segments.txt`` (out = 0, back = 1) +
+    ``synth_info.json`` with the evaluation window, so every revisit runs the other way.
+    """
+    rng = np.random.default_rng(seed)
+    world = rng.uniform([-15, -10, 0], [length + 15, 10, 3], size=(world_points, 3))
+    xs = np.concatenate([np.arange(length), np.arange(length)[::-1]]).astype(float)
+    positions = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], 1)
+    (root / "scans").mkdir(parents=True)
+    for index, position in enumerate(positions):
+        near = world[np.linalg.norm(world[:, :2] - position[:2], axis=1) < radius_m] - position
+        scan = near + 0.02 * rng.standard_normal(near.shape)
+        np.save(root / "scans" / f"{index:06d}.npy", scan.astype(np.float32))
+    np.savetxt(root / "positions.txt", positions, fmt="%.3f")
+    np.savetxt(root / "segments.txt", (xs >= length / 2).astype(int), fmt="%d")
+    (root / "synth_info.json").write_text(json.dumps({"eval_window_frames": window}))
+    return root
+
+
+@pytest.fixture
+def make_corridor() -> Callable[..., Path]:
+    """Factory fixture: ``make_corridor(root, length=..., seed=..., window=...) -> root``."""
+    return write_corridor

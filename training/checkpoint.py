@@ -13,7 +13,6 @@ Checkpoints saved by the authors' trainer (``base/base_trainer.py``: a dict with
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import pickle
 import zipfile
@@ -28,6 +27,7 @@ from pnpgap_infer import __version__
 from pnpgap_infer.atomic import atomic_path
 from pnpgap_infer.contract import NUM_POINTS, PreprocessConfig
 from pnpgap_infer.errors import ModelFileError
+from pnpgap_infer.meta import file_sha256
 
 from .models.place_model import PlaceModel
 from .models.registry import MODEL_BUILDERS, build_descriptor_model
@@ -104,15 +104,6 @@ class LoadedCheckpoint:
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
             raise ValueError(f"source must be one of {SOURCES}, got {self.source!r}")
-
-
-def file_sha256(path: str | Path) -> str:
-    """Hex sha256 of a file, read in 1 MiB chunks."""
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def build_place_model(

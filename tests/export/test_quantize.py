@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import json
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -24,23 +24,6 @@ from training.models.pgap_net import PGAPNet  # noqa: E402
 NUM_POINTS = 256
 
 
-def _corridor(root: Path, length: int = 12, seed: int = 0) -> Path:
-    """Out and back along a corridor of random 'trees' (folder format: scans/ + positions)."""
-    rng = np.random.default_rng(seed)
-    world = rng.uniform([-15, -10, 0], [30, 10, 3], size=(3000, 3))
-    xs = np.concatenate([np.arange(length), np.arange(length)[::-1]]).astype(float)
-    positions = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], 1)
-    (root / "scans").mkdir(parents=True)
-    for index, position in enumerate(positions):
-        near = world[np.linalg.norm(world[:, :2] - position[:2], axis=1) < 10.0] - position
-        scan = near + 0.02 * rng.standard_normal(near.shape)
-        np.save(root / "scans" / f"{index:06d}.npy", scan.astype(np.float32))
-    np.savetxt(root / "positions.txt", positions, fmt="%.3f")
-    np.savetxt(root / "segments.txt", (xs >= length / 2).astype(int), fmt="%d")
-    (root / "synth_info.json").write_text(json.dumps({"eval_window_frames": 4}))
-    return root
-
-
 @pytest.fixture(scope="module")
 def fp32_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch.manual_seed(0)
@@ -54,8 +37,12 @@ def fp32_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
 
 
-def test_int8_kept_with_recall_report(fp32_model: Path, tmp_path: Path) -> None:
-    sequence = _corridor(tmp_path / "held_out")
+def test_int8_kept_with_recall_report(
+    make_corridor: Callable[..., Path], fp32_model: Path, tmp_path: Path
+) -> None:
+    sequence = make_corridor(
+        tmp_path / "held_out", length=12, window=4, world_points=3000, radius_m=10.0
+    )
     report = quantize_int8(fp32_model, sequence, tmp_path / "model.int8.onnx")
     assert report.path.is_file()
     assert report.num_queries > 0
@@ -80,7 +67,10 @@ def test_int8_kept_with_recall_report(fp32_model: Path, tmp_path: Path) -> None:
 
 
 def test_int8_refused_when_recall_drops(
-    fp32_model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    make_corridor: Callable[..., Path],
+    fp32_model: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     import pnpgap_infer.evaluation.runner as runner
 
@@ -89,15 +79,21 @@ def test_int8_refused_when_recall_drops(
         return SimpleNamespace(recall_at_1=0.80 if is_int8 else 0.90, num_counted=10)
 
     monkeypatch.setattr(runner, "evaluate_sequence", fake_evaluate)
-    sequence = _corridor(tmp_path / "held_out")
+    sequence = make_corridor(
+        tmp_path / "held_out", length=12, window=4, world_points=3000, radius_m=10.0
+    )
     out = tmp_path / "model.int8.onnx"
     with pytest.raises(ModelContractError, match=r"10\.00 points below fp32"):
         quantize_int8(fp32_model, sequence, out)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["held_out"]
 
 
-def test_int8_rejects_bad_arguments(fp32_model: Path, tmp_path: Path) -> None:
-    sequence = _corridor(tmp_path / "held_out")
+def test_int8_rejects_bad_arguments(
+    make_corridor: Callable[..., Path], fp32_model: Path, tmp_path: Path
+) -> None:
+    sequence = make_corridor(
+        tmp_path / "held_out", length=12, window=4, world_points=3000, radius_m=10.0
+    )
     with pytest.raises(ValueError, match=r"new \.onnx path"):
         quantize_int8(fp32_model, sequence, fp32_model)
     with pytest.raises(ValueError, match="max_drop_pp"):

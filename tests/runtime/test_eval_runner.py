@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -24,27 +25,10 @@ from pnpgap_infer.runtime import DescriptorModel
 from pnpgap_infer.sequences import load_sequence
 
 
-def write_corridor(root: Path, *, length: int = 20, seed: int = 0, window: int = 5) -> Path:
-    """Out and back along a 20 m corridor in a random 'orchard' of points; folder format."""
-    rng = np.random.default_rng(seed)
-    world = rng.uniform([-15, -10, 0], [35, 10, 3], size=(5000, 3))
-    xs = np.concatenate([np.arange(length), np.arange(length)[::-1]]).astype(float)
-    positions = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], 1)
-    (root / "scans").mkdir(parents=True)
-    for index, position in enumerate(positions):
-        near = world[np.linalg.norm(world[:, :2] - position[:2], axis=1) < 12.0] - position
-        scan = near + 0.02 * rng.standard_normal(near.shape)
-        np.save(root / "scans" / f"{index:06d}.npy", scan.astype(np.float32))
-    np.savetxt(root / "positions.txt", positions, fmt="%.3f")
-    np.savetxt(root / "segments.txt", (xs >= length / 2).astype(int), fmt="%d")
-    (root / "synth_info.json").write_text(json.dumps({"eval_window_frames": window}))
-    return root
-
-
 def test_evaluate_sequence_uses_its_window_and_queries(
-    tmp_path: Path, tiny_onnx_model: Path
+    make_corridor: Callable[..., Path], tmp_path: Path, tiny_onnx_model: Path
 ) -> None:
-    sequence = load_sequence(write_corridor(tmp_path / "seq"))
+    sequence = load_sequence(make_corridor(tmp_path / "seq"))
     embedder = onnx_embedder(tiny_onnx_model, threads=1)
     result = evaluate_sequence(sequence, embedder)
     expected = select_eval_queries(sequence.positions, sequence.segments, window_frames=5)
@@ -55,8 +39,10 @@ def test_evaluate_sequence_uses_its_window_and_queries(
     assert wider.window_frames == 15 and wider.num_queries < result.num_queries
 
 
-def test_descriptors_match_scan_by_scan_runtime(tmp_path: Path, tiny_onnx_model: Path) -> None:
-    sequence = load_sequence(write_corridor(tmp_path / "seq", length=6))
+def test_descriptors_match_scan_by_scan_runtime(
+    make_corridor: Callable[..., Path], tmp_path: Path, tiny_onnx_model: Path
+) -> None:
+    sequence = load_sequence(make_corridor(tmp_path / "seq", length=6))
     embedder = onnx_embedder(tiny_onnx_model, threads=1)
     batched = compute_descriptors(sequence, embedder, batch_size=5)
     model = DescriptorModel.from_files(tiny_onnx_model, threads=1)
@@ -74,9 +60,11 @@ def test_descriptors_match_scan_by_scan_runtime(tmp_path: Path, tiny_onnx_model:
     )
 
 
-def test_runs_over_a_dataset_root_and_summary(tmp_path: Path, make_tiny_onnx) -> None:
-    write_corridor(tmp_path / "root" / "a", seed=1)
-    write_corridor(tmp_path / "root" / "b", seed=2)
+def test_runs_over_a_dataset_root_and_summary(
+    make_corridor: Callable[..., Path], tmp_path: Path, make_tiny_onnx
+) -> None:
+    make_corridor(tmp_path / "root" / "a", seed=1)
+    make_corridor(tmp_path / "root" / "b", seed=2)
     sequences = expand_sequences([tmp_path / "root"])
     assert [s.name for s in sequences] == ["a", "b"]
     embedders = [
