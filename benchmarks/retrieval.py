@@ -196,11 +196,11 @@ class RetrievalConfig:
 
 
 def _sequences(config: RetrievalConfig, preset: RetrievalPreset, out_dir: Path) -> list[Path]:
-    from pnpgap_infer.sequences import list_sequences
+    from pnpgap.training.sequences import list_sequences
 
     if config.data is not None:
         return list_sequences(config.data)
-    from pnpgap_infer.synth import SynthConfig, generate_sequence
+    from pnpgap.training.synth import SynthConfig, generate_sequence
 
     root = out_dir / "synthetic"
     paths = []
@@ -229,7 +229,7 @@ def _train_config(
     test_path: Path,
     run_dir: Path,
 ) -> Any:
-    from training.config import load_config
+    from pnpgap.training.config import load_config
 
     base = load_config(preset=preset.train_preset, overrides=config.overrides)
     data = dataclasses.replace(
@@ -267,8 +267,8 @@ def _run_fold(
     out_dir: Path,
 ) -> dict[str, Any]:
     """Train on the other sequences, evaluate on ``held_out``; cached in ``fold.json``."""
-    from training.evaluate import evaluate_cross_validation
-    from training.trainer import train
+    from pnpgap.training.evaluate import evaluate_cross_validation
+    from pnpgap.training.trainer import train
 
     run_dir = out_dir / "runs" / variant.slug / held_out.name
     marker = run_dir / "fold.json"
@@ -429,8 +429,8 @@ def retrieval_tables(result: dict[str, Any]) -> list[Table]:
 def _plots(result: dict[str, Any], folder: Path) -> list[Path]:
     """One top-k recall figure per held-out sequence with every comparison variant."""
     try:
-        from pnpgap_infer.evaluation.plots import plot_recall_curves
-        from pnpgap_infer.evaluation.protocol import RetrievalResult
+        from pnpgap.training.evaluation.plots import plot_recall_curves
+        from pnpgap.training.evaluation.protocol import RetrievalResult
     except ImportError as err:
         logger.warning("no plots: %s", err)
         return []

@@ -148,8 +148,7 @@ def _time_torch(
     kind: str, batch: npt.NDArray[np.float32], config: RuntimeConfig, repeats: int
 ) -> tuple[int, Timing, Any]:
     import torch
-
-    from training.models.registry import build_descriptor_model
+    from pnpgap.training.models.registry import build_descriptor_model
 
     torch.manual_seed(config.seed)
     model = build_descriptor_model(kind, {}).eval().to(config.device)
@@ -167,7 +166,8 @@ def _time_torch(
 
 
 def _export_pgap(model: Any, folder: Path, num_points: int) -> Path:
-    from export.onnx_export import export_descriptor
+    from pnpgap.export.onnx_export import export_descriptor
+
     from pnpgap_infer.contract import PreprocessConfig
 
     return export_descriptor(

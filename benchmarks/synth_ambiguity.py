@@ -25,13 +25,13 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+from pnpgap.training.sequences import SYNTH_INFO_FILE, SequenceData, load_sequence
+from pnpgap.training.synth import PRESETS, SynthConfig, generate_sequence
 from rich.console import Console
 from rich.table import Table
 
 from pnpgap_infer.errors import DatasetError
 from pnpgap_infer.progress import track
-from pnpgap_infer.sequences import SYNTH_INFO_FILE, SequenceData, load_sequence
-from pnpgap_infer.synth import PRESETS, SynthConfig, generate_sequence
 
 __all__ = ["AmbiguityResult", "main", "measure_ambiguity", "ring_height_descriptor"]
 

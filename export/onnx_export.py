@@ -26,6 +26,8 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from pnpgap.training.models.aggregators import GAP, GAPPFI, PFI
+from pnpgap.training.models.pgap_net import PGAPNet
 from torch import nn
 
 from pnpgap_infer import __version__
@@ -33,8 +35,6 @@ from pnpgap_infer.atomic import publish_mode
 from pnpgap_infer.contract import INPUT_NAME, ONNX_OPSET, OUTPUT_NAME, PreprocessConfig
 from pnpgap_infer.errors import ModelContractError
 from pnpgap_infer.meta import PRECISIONS, ModelMeta, file_sha256, write_model_meta
-from training.models.aggregators import GAP, GAPPFI, PFI
-from training.models.pgap_net import PGAPNet
 
 from .verify import PARITY_TOLERANCE, verify_export
 
@@ -335,7 +335,7 @@ def export_checkpoint(
         ModelFileError: the checkpoint cannot be read.
         ModelContractError: the export breaks the contract or fails the parity check.
     """
-    from training.checkpoint import load_checkpoint
+    from pnpgap.training.checkpoint import load_checkpoint
 
     ckpt_path = Path(ckpt_path)
     loaded = load_checkpoint(ckpt_path)

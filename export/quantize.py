@@ -75,9 +75,10 @@ class _Calibration:
 
 
 def _calibration_scans(sequence_path: Path, meta: ModelMeta) -> npt.NDArray[np.float32]:
+    from pnpgap.training.sequences import load_sequence
+
     from pnpgap_infer.io import read_scan
     from pnpgap_infer.preprocess import preprocess_scan
-    from pnpgap_infer.sequences import load_sequence
 
     paths = load_sequence(sequence_path).scan_paths
     if not paths:
@@ -151,12 +152,12 @@ def quantize_int8(
             input is not an fp32 model.
         ModelFileError: missing/invalid model or sidecar. DatasetError: unreadable sequence.
     """
-    from pnpgap_infer.evaluation.runner import (
+    from pnpgap.training.evaluation.runner import (
         compute_descriptors,
         evaluate_sequence,
         onnx_embedder,
     )
-    from pnpgap_infer.sequences import load_sequence
+    from pnpgap.training.sequences import load_sequence
 
     fp32_path = Path(fp32_path)
     meta = read_model_meta(fp32_path)

@@ -19,6 +19,7 @@ import numpy.typing as npt
 from .errors import DatasetError, IndexMismatchError, ScanFormatError
 from .index import IndexSpec, manifest_path_for
 from .io.sources import count_scans, expand_sources, iter_scans
+from .poses import read_positions
 from .preprocess import preprocess_scan
 from .progress import track
 from .recognizer import PlaceRecognizer
@@ -211,8 +212,6 @@ def _open(
 def _positions(poses: str | Path | None, total: int) -> npt.NDArray[np.float64] | None:
     if poses is None:
         return None
-    from .layout import read_positions
-
     positions = read_positions(poses)
     if len(positions) != total:
         raise DatasetError(

@@ -9,9 +9,9 @@ import argparse
 from pathlib import Path
 
 import torch
+from pnpgap.training.checkpoint import build_place_model, save_checkpoint
 
 from pnpgap_infer.contract import PreprocessConfig
-from training.checkpoint import build_place_model, save_checkpoint
 
 
 def main() -> None:

@@ -17,17 +17,17 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import torch
-
-from pnpgap_infer.contract import PreprocessConfig
-from pnpgap_infer.evaluation.protocol import RetrievalResult
-from pnpgap_infer.evaluation.report import METRICS, mean_over_folds
-from pnpgap_infer.evaluation.runner import (
+from pnpgap.training.evaluation.protocol import RetrievalResult
+from pnpgap.training.evaluation.report import METRICS, mean_over_folds
+from pnpgap.training.evaluation.runner import (
     Embedder,
     evaluate_folds,
     evaluate_runs,
     expand_sequences,
 )
-from pnpgap_infer.sequences import SequenceData, load_sequence
+from pnpgap.training.sequences import SequenceData, load_sequence
+
+from pnpgap_infer.contract import PreprocessConfig
 
 from .checkpoint import load_checkpoint
 

@@ -10,7 +10,7 @@ Recall@1 every epoch with early stopping. Differences from the authors' trainer,
   (the authors select the model on the test sequence; we offer it only explicitly);
 * scans are preprocessed once into a cache (:mod:`training.datasets.cache`).
 
-Multi-process data parallel: start with ``torchrun --nproc_per_node=K -m training ...``; the
+Multi-process data parallel: start with ``torchrun --nproc_per_node=K -m pnpgap.training ...``; the
 entry point initialises ``torch.distributed`` (gloo on CPU, nccl on CUDA) and this module shards
 the tuples DistributedSampler-style; only rank 0 writes files and validates.
 """
@@ -33,13 +33,13 @@ import numpy as np
 import numpy.typing as npt
 import torch
 import torch.distributed as dist
+from pnpgap.training.mining import select_eval_queries
+from pnpgap.training.sequences import SequenceData, list_sequences, load_sequence
 from torch import nn
 from torch.utils.data import DistributedSampler
 
 from pnpgap_infer.atomic import write_text_atomic
 from pnpgap_infer.errors import ModelFileError
-from pnpgap_infer.mining import select_eval_queries
-from pnpgap_infer.sequences import SequenceData, list_sequences, load_sequence
 
 from .checkpoint import _plain, build_place_model, load_checkpoint, save_checkpoint
 from .config import ConfigError, ExperimentConfig, save_config
@@ -228,7 +228,7 @@ def _validate(
     amp_dtype: torch.dtype | None,
 ) -> dict[str, float]:
     """Mean Recall@1 (and Recall@1%) over the validation sequences, the paper's protocol."""
-    from pnpgap_infer.evaluation.protocol import evaluate_place_recognition
+    from pnpgap.training.evaluation.protocol import evaluate_place_recognition
 
     tc = config.train
     recalls, recalls_1pct = [], []

@@ -14,7 +14,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from . import app
+from .app import app
 
 index_app = typer.Typer(
     help="Build and extend place databases.", no_args_is_help=True, rich_markup_mode="rich"

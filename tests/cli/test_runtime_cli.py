@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
+from collections.abc import Callable
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
@@ -19,23 +18,9 @@ pytest.importorskip("onnx")
 runner = CliRunner()
 
 
-def _runtime_fixtures() -> ModuleType:
-    """The tiny-ONNX builders of tests/runtime/conftest.py (fixtures there are not visible here)."""
-    path = Path(__file__).resolve().parents[1] / "runtime" / "conftest.py"
-    spec = importlib.util.spec_from_file_location("_runtime_conftest", path)
-    if spec is None or spec.loader is None:
-        raise RuntimeError(f"cannot import {path}")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture
-def model(tmp_path: Path) -> Path:
-    fixtures = _runtime_fixtures()
-    onnx_path = fixtures.build_tiny_onnx(tmp_path / "model" / "model.onnx")
-    fixtures.write_model_meta(fixtures.tiny_meta(onnx_path), onnx_path)
-    return onnx_path
+def model(tmp_path: Path, make_tiny_onnx: Callable[..., Path]) -> Path:
+    return make_tiny_onnx(path=tmp_path / "model" / "model.onnx")
 
 
 @pytest.fixture

@@ -10,18 +10,18 @@ import pytest
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
+from pnpgap.export import onnx_export  # noqa: E402
+from pnpgap.export.onnx_export import export_checkpoint, export_descriptor, fold_batchnorm  # noqa: E402
+from pnpgap.export.verify import parity_shapes  # noqa: E402
+from pnpgap.training.models.pgap_net import PGAPNet  # noqa: E402
+from pnpgap.training.models.place_model import PlaceModel  # noqa: E402
+from pnpgap.training.models.slc_head import SLCHead  # noqa: E402
 from torch import nn  # noqa: E402
 
-from export import onnx_export  # noqa: E402
-from export.onnx_export import export_checkpoint, export_descriptor, fold_batchnorm  # noqa: E402
-from export.verify import parity_shapes  # noqa: E402
 from pnpgap_infer.contract import PreprocessConfig  # noqa: E402
 from pnpgap_infer.errors import ModelContractError  # noqa: E402
 from pnpgap_infer.meta import file_sha256, read_model_meta  # noqa: E402
 from pnpgap_infer.runtime import DescriptorModel  # noqa: E402
-from training.models.pgap_net import PGAPNet  # noqa: E402
-from training.models.place_model import PlaceModel  # noqa: E402
-from training.models.slc_head import SLCHead  # noqa: E402
 
 NUM_POINTS = 256
 PREPROCESS = PreprocessConfig(num_points=NUM_POINTS, min_points=16)
@@ -273,7 +273,7 @@ def test_bad_arguments(tmp_path: Path) -> None:
 
 
 def test_export_checkpoint_strips_slc(tmp_path: Path) -> None:
-    from training.checkpoint import build_place_model, save_checkpoint
+    from pnpgap.training.checkpoint import build_place_model, save_checkpoint
 
     model = build_place_model("pgap", {}, num_segments=4, slc=True).eval()
     ckpt = save_checkpoint(

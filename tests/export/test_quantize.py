@@ -13,13 +13,14 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime.quantization")
 
-from export.onnx_export import export_descriptor  # noqa: E402
-from export.quantize import quantize_int8  # noqa: E402
+from pnpgap.export.onnx_export import export_descriptor  # noqa: E402
+from pnpgap.export.quantize import quantize_int8  # noqa: E402
+from pnpgap.training.models.pgap_net import PGAPNet  # noqa: E402
+
 from pnpgap_infer.contract import PreprocessConfig  # noqa: E402
 from pnpgap_infer.errors import ModelContractError  # noqa: E402
 from pnpgap_infer.meta import read_model_meta  # noqa: E402
 from pnpgap_infer.runtime import DescriptorModel  # noqa: E402
-from training.models.pgap_net import PGAPNet  # noqa: E402
 
 NUM_POINTS = 256
 
@@ -72,7 +73,7 @@ def test_int8_refused_when_recall_drops(
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    import pnpgap_infer.evaluation.runner as runner
+    import pnpgap.training.evaluation.runner as runner
 
     def fake_evaluate(sequence: object, embedder: object, *, descriptors: object) -> object:
         is_int8 = "int8" in str(getattr(embedder, "name", ""))

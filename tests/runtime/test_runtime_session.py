@@ -31,7 +31,7 @@ from pnpgap_infer.runtime import DescriptorModel, _chunk_bounds, available_provi
 ort = pytest.importorskip("onnxruntime")
 
 TinyOnnxFactory = Callable[..., Path]
-TINY_NUM_POINTS = 512  # what tests/runtime/conftest.py writes into the sidecar
+TINY_NUM_POINTS = 512  # what tests/conftest.py writes into the sidecar
 
 
 def _batch(count: int, points: int = TINY_NUM_POINTS, seed: int = 0) -> np.ndarray:

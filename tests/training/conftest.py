@@ -13,8 +13,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 import pytest
-
-from pnpgap_infer.layout import (
+from pnpgap.training.layout import (
     EXTRACTED_DIR,
     POINT_CLOUD_DIR,
     POSITIONS_FILE,

@@ -8,17 +8,17 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from torch import nn  # noqa: E402
-
-from pnpgap_infer.contract import PreprocessConfig  # noqa: E402
-from pnpgap_infer.errors import ModelFileError  # noqa: E402
-from training.checkpoint import (  # noqa: E402
+from pnpgap.training.checkpoint import (  # noqa: E402
     FORMAT_VERSION,
     build_place_model,
     file_sha256,
     load_checkpoint,
     save_checkpoint,
 )
+from torch import nn  # noqa: E402
+
+from pnpgap_infer.contract import PreprocessConfig  # noqa: E402
+from pnpgap_infer.errors import ModelFileError  # noqa: E402
 
 
 def _small_model(slc: bool = True) -> object:

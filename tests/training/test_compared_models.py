@@ -10,21 +10,20 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import torch.nn.functional as F  # noqa: E402
-
-from training.models.logg3d import (  # noqa: E402
+from pnpgap.training.models.logg3d import (  # noqa: E402
     LOGG3D,
     SparseConv3d,
     SparseVoxels,
     _Context,
     second_order_pool,
 )
-from training.models.logg3d import REFERENCE_PARAMS as LOGG3D_REFERENCE  # noqa: E402
-from training.models.overlap_transformer import (  # noqa: E402
+from pnpgap.training.models.logg3d import REFERENCE_PARAMS as LOGG3D_REFERENCE  # noqa: E402
+from pnpgap.training.models.overlap_transformer import (  # noqa: E402
     REFERENCE_PARAMS as OT_REFERENCE,
 )
-from training.models.overlap_transformer import OverlapTransformer, range_image  # noqa: E402
-from training.models.pointnetvlad import PointNetVLAD  # noqa: E402
-from training.models.registry import build_descriptor_model  # noqa: E402
+from pnpgap.training.models.overlap_transformer import OverlapTransformer, range_image  # noqa: E402
+from pnpgap.training.models.pointnetvlad import PointNetVLAD  # noqa: E402
+from pnpgap.training.models.registry import build_descriptor_model  # noqa: E402
 
 # Small configurations keep the forward passes to milliseconds on a shared 2-core CPU.
 TINY = {

@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from training.config import (
+from pnpgap.training.config import (
     PRESETS,
     ConfigError,
     ExperimentConfig,

@@ -10,18 +10,19 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from pnpgap_infer.contract import PreprocessConfig  # noqa: E402
-from pnpgap_infer.io import read_scan  # noqa: E402
-from pnpgap_infer.mining import is_negative_matrix  # noqa: E402
-from pnpgap_infer.preprocess import preprocess_scan  # noqa: E402
-from pnpgap_infer.sequences import load_sequence  # noqa: E402
-from training.datasets import (  # noqa: E402
+from pnpgap.training.datasets import (  # noqa: E402
     ScanDataset,
     TupleDataset,
     build_scan_cache,
     segment_classes,
 )
-from training.datasets.augment import augment_points, random_z_rotation  # noqa: E402
+from pnpgap.training.datasets.augment import augment_points, random_z_rotation  # noqa: E402
+from pnpgap.training.mining import is_negative_matrix  # noqa: E402
+from pnpgap.training.sequences import load_sequence  # noqa: E402
+
+from pnpgap_infer.contract import PreprocessConfig  # noqa: E402
+from pnpgap_infer.io import read_scan  # noqa: E402
+from pnpgap_infer.preprocess import preprocess_scan  # noqa: E402
 
 PRE = PreprocessConfig(num_points=64)
 

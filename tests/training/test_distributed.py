@@ -1,4 +1,4 @@
-"""Two CPU processes on gloo through torchrun and the real entry point (``-m training``)."""
+"""Two CPU processes on gloo through torchrun and the real entry point (``-m pnpgap.training``)."""
 
 from __future__ import annotations
 
@@ -12,14 +12,14 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from training.checkpoint import load_checkpoint  # noqa: E402
+from pnpgap.training.checkpoint import load_checkpoint  # noqa: E402
 
 
 def test_two_process_gloo_run(tiny_sequences: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "ddp"
     command = [
         sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-        "-m", "training", "--preset", "ci-tiny",
+        "-m", "pnpgap.training", "--preset", "ci-tiny",
         "--data", str(tiny_sequences["train"]), "--val", str(tiny_sequences["val"]),
         "--out", str(out), "--set", "train.eval_window_frames=20", "--set", "train.batch_tuples=4",
     ]  # fmt: skip

@@ -10,26 +10,26 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from typer.testing import CliRunner  # noqa: E402
-
-from pnpgap_infer.cli import app  # noqa: E402
-from pnpgap_infer.contract import PreprocessConfig  # noqa: E402
-from pnpgap_infer.evaluation.runner import (  # noqa: E402
-    compute_descriptors,
-    evaluate_sequence,
-    onnx_embedder,
-)
-from pnpgap_infer.io import read_scan  # noqa: E402
-from pnpgap_infer.preprocess import preprocess_scan  # noqa: E402
-from pnpgap_infer.sequences import load_sequence  # noqa: E402
-from training.checkpoint import save_checkpoint  # noqa: E402
-from training.evaluate import (  # noqa: E402
+from pnpgap.training.checkpoint import save_checkpoint  # noqa: E402
+from pnpgap.training.evaluate import (  # noqa: E402
     checkpoint_embedder,
     evaluate_cross_domain,
     evaluate_cross_validation,
 )
-from training.models.pgap_net import PGAPNet  # noqa: E402
-from training.models.place_model import PlaceModel  # noqa: E402
+from pnpgap.training.evaluation.runner import (  # noqa: E402
+    compute_descriptors,
+    evaluate_sequence,
+    onnx_embedder,
+)
+from pnpgap.training.models.pgap_net import PGAPNet  # noqa: E402
+from pnpgap.training.models.place_model import PlaceModel  # noqa: E402
+from pnpgap.training.sequences import load_sequence  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from pnpgap_infer.cli import app  # noqa: E402
+from pnpgap_infer.contract import PreprocessConfig  # noqa: E402
+from pnpgap_infer.io import read_scan  # noqa: E402
+from pnpgap_infer.preprocess import preprocess_scan  # noqa: E402
 
 PREPROCESS = PreprocessConfig(num_points=256, min_points=16)
 
@@ -102,7 +102,7 @@ def test_cross_validation_and_cross_domain_tables(tmp_path: Path) -> None:
 
 
 def _export_or_skip(checkpoint: Path, out: Path) -> Path:
-    onnx_export = pytest.importorskip("export.onnx_export")
+    onnx_export = pytest.importorskip("pnpgap.export.onnx_export")
     exporter = getattr(onnx_export, "export_checkpoint", None)
     if exporter is None:
         pytest.skip("export.onnx_export.export_checkpoint not available yet")

@@ -8,7 +8,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from training.losses import (  # noqa: E402
+from pnpgap.training.losses import (  # noqa: E402
     batched_lazy_triplet_loss,
     combined_loss,
     descriptor_distance,

@@ -6,8 +6,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from training.checkpoint import build_place_model  # noqa: E402
-from training.models.pgap_net import PGAPNet  # noqa: E402
+from pnpgap.training.checkpoint import build_place_model  # noqa: E402
+from pnpgap.training.models.pgap_net import PGAPNet  # noqa: E402
 
 
 def _trained_bn_model() -> PGAPNet:

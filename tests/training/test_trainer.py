@@ -9,9 +9,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from training.checkpoint import load_checkpoint  # noqa: E402
-from training.config import ConfigError, ExperimentConfig, load_config  # noqa: E402
-from training.trainer import train  # noqa: E402
+from pnpgap.training.checkpoint import load_checkpoint  # noqa: E402
+from pnpgap.training.config import ConfigError, ExperimentConfig, load_config  # noqa: E402
+from pnpgap.training.trainer import train  # noqa: E402
 
 
 def _config(seqs: dict[str, Path], out: Path, *extra: str) -> ExperimentConfig:

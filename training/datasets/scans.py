@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
+from pnpgap.training.sequences import SequenceData
 from torch.utils.data import Dataset
-
-from pnpgap_infer.sequences import SequenceData
 
 from .cache import ScanCache
 

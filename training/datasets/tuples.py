@@ -26,11 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 import torch
+from pnpgap.training.ground_truth import TrainingTuples
+from pnpgap.training.mining import is_negative_matrix, mine_training_tuples
+from pnpgap.training.sequences import SequenceData
 from torch.utils.data import Dataset
-
-from pnpgap_infer.ground_truth import TrainingTuples
-from pnpgap_infer.mining import is_negative_matrix, mine_training_tuples
-from pnpgap_infer.sequences import SequenceData
 
 from .cache import ScanCache
 

@@ -1,0 +1,291 @@
+"""``pnpgap bench runtime | query-scaling | retrieval``: the paper's tables, measured here.
+
+Thin wrappers over :mod:`benchmarks`; they need the repository's ``benchmarks`` package (and
+torch for ``runtime``/``retrieval``), imported inside the command bodies.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from pnpgap_infer.cli.app import app
+
+logger = logging.getLogger(__name__)
+
+bench_app = typer.Typer(
+    help="Benchmarks: runtime/parameter table, FAISS query scaling, retrieval recall.",
+    no_args_is_help=True,
+)
+app.add_typer(bench_app, name="bench")
+
+_MODEL_NAMES = ("pgap", "pointnetvlad", "overlap_transformer", "logg3d")  # = benchmarks MODELS
+
+
+def _split_models(text: str) -> tuple[str, ...]:
+    if text.strip().lower() == "all":
+        return _MODEL_NAMES
+    names = tuple(part.strip() for part in text.split(",") if part.strip())
+    unknown = [n for n in names if n not in _MODEL_NAMES]
+    if unknown or not names:
+        raise typer.BadParameter(
+            f"unknown model(s) {unknown or [text]}; choose from all, {', '.join(_MODEL_NAMES)}"
+        )
+    return names
+
+
+def _check_device(value: str) -> str:
+    if value not in ("cpu", "cuda"):
+        raise typer.BadParameter(f"device must be cpu or cuda, got {value!r}")
+    return value
+
+
+def _emit(
+    title: str,
+    result: dict[str, Any],
+    json_out: Path | None,
+    markdown_out: Path | None,
+) -> None:
+    """Print the tables and write the JSON/Markdown copies that were asked for."""
+    from rich.console import Console
+
+    _checkout_on_path()
+    from benchmarks.report import (
+        render_markdown,
+        render_rich,
+        tables_from_result,
+        write_json,
+        write_text,
+    )
+
+    tables = tables_from_result(result)
+    render_rich(title, result["machine"], tables, Console())
+    if json_out is not None:
+        write_json(json_out, result)
+        typer.echo(f"wrote {json_out}")
+    if markdown_out is not None:
+        write_text(markdown_out, render_markdown(title, result["machine"], tables))
+        typer.echo(f"wrote {markdown_out}")
+
+
+def _checkout_on_path() -> None:
+    """Make the checkout's ``benchmarks`` package importable: it is not in the wheel.
+
+    With an editable install the runtime package sits in the checkout, beside ``benchmarks/``.
+    """
+    import pnpgap_infer
+
+    root = Path(pnpgap_infer.__file__).resolve().parents[1]
+    if (root / "benchmarks" / "__init__.py").is_file() and str(root) not in sys.path:
+        sys.path.append(str(root))
+
+
+def _benchmarks_missing(err: ImportError) -> ImportError:
+    return ImportError(
+        "pnpgap bench runs from a checkout of the pnpgap repository: in it, "
+        f"pip install -e '.[train]' (CPU torch first, as the README says): {err}"
+    )
+
+
+@bench_app.command("runtime")
+def runtime(
+    json_out: Path | None = typer.Option(None, "--json", dir_okay=False, help="Write JSON here."),
+    markdown_out: Path | None = typer.Option(
+        None, "--markdown", dir_okay=False, help="Write Markdown here."
+    ),
+    repeats: int = typer.Option(20, "--repeats", min=1, help="Timed batches for PNPGAP."),
+    heavy_repeats: int = typer.Option(
+        5, "--heavy-repeats", min=1, help="Timed batches for the compared (slower) models."
+    ),
+    warmup: int = typer.Option(3, "--warmup", min=0, help="Untimed batches first."),
+    threads: int | None = typer.Option(
+        None, "--threads", min=1, help="torch/onnxruntime threads (default: libraries' choice)."
+    ),
+    batch: int = typer.Option(20, "--batch", min=1, help="Scans per batch (paper: 20)."),
+    points: int = typer.Option(10_000, "--points", min=1, help="Points per scan (paper: 10k)."),
+    device: str = typer.Option("cpu", "--device", callback=_check_device, help="cpu | cuda."),
+    models: str = typer.Option(
+        "all", "--models", help="Comma list of pgap, pointnetvlad, overlap_transformer, logg3d."
+    ),
+    onnx: bool = typer.Option(True, "--onnx/--no-onnx", help="Time PNPGAP via onnxruntime."),
+    end_to_end: bool = typer.Option(
+        True, "--end-to-end/--no-end-to-end", help="Time PlaceRecognizer per scan."
+    ),
+    e2e_repeats: int = typer.Option(50, "--e2e-repeats", min=1, help="End-to-end repetitions."),
+    database_size: int = typer.Option(
+        1000, "--database-size", min=1, help="Places searched by the end-to-end query."
+    ),
+    extra_onnx: list[Path] | None = typer.Option(
+        None,
+        "--onnx-model",
+        exists=True,
+        dir_okay=False,
+        help="Also time this exported model (e.g. model.int8.onnx); repeatable.",
+    ),
+) -> None:
+    """Parameters and time per batch of every model, side by side (the paper's runtime table).
+
+    Examples:
+
+        pnpgap bench runtime --threads 2 --json runtime.json --markdown runtime.md
+
+        pnpgap bench runtime --models pgap,pointnetvlad --repeats 50
+
+        pnpgap bench runtime --repeats 1 --heavy-repeats 1 --points 256 --batch 2
+
+        pnpgap bench runtime --models pgap --onnx-model model.onnx --onnx-model model.int8.onnx
+    """
+    try:
+        _checkout_on_path()
+        from benchmarks.runtime import RuntimeConfig, run_runtime
+    except ImportError as err:
+        raise _benchmarks_missing(err) from err
+    try:
+        config = RuntimeConfig(
+            batch=batch,
+            points=points,
+            repeats=repeats,
+            warmup=warmup,
+            threads=threads,
+            device=device,
+            models=_split_models(models),
+            heavy_repeats=heavy_repeats,
+            onnx=onnx,
+            end_to_end=end_to_end,
+            e2e_repeats=e2e_repeats,
+            database_size=database_size,
+            extra_onnx=tuple(extra_onnx or ()),
+        )
+        result = run_runtime(config, show_progress=True)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from err
+    _emit("pnpgap bench runtime", result, json_out, markdown_out)
+
+
+@bench_app.command("query-scaling")
+def query_scaling(
+    json_out: Path | None = typer.Option(None, "--json", dir_okay=False, help="Write JSON here."),
+    markdown_out: Path | None = typer.Option(
+        None, "--markdown", dir_okay=False, help="Write Markdown here."
+    ),
+    sizes: str = typer.Option("1k,10k,100k", "--sizes", help="Database sizes, e.g. 1k,10k,100k."),
+    million: bool = typer.Option(False, "--million", help="Add 1M (about 1 GB, minutes)."),
+    index_types: str = typer.Option("flat,hnsw,ivf", "--index", help="Comma list of index types."),
+    queries: int = typer.Option(1000, "--queries", min=1, help="Queries per database size."),
+    latency_queries: int = typer.Option(
+        200, "--latency-queries", min=1, help="Queries timed one call at a time."
+    ),
+    k: int = typer.Option(5, "--k", min=1, help="Neighbours per query."),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="FAISS threads."),
+    ivf_nprobe: int = typer.Option(8, "--nprobe", min=1, help="IVF cells visited per query."),
+    hnsw_ef_search: int = typer.Option(64, "--ef-search", min=1, help="HNSW search beam."),
+) -> None:
+    """FAISS search latency, memory and recall@1 (vs exact) against database size.
+
+    Examples:
+
+        pnpgap bench query-scaling --threads 1 --json scaling.json
+
+        pnpgap bench query-scaling --million --index flat,hnsw
+
+        pnpgap bench query-scaling --sizes 1k --queries 50 --latency-queries 10
+    """
+    try:
+        _checkout_on_path()
+        from benchmarks.query_scaling import (
+            QueryScalingConfig,
+            parse_sizes,
+            run_query_scaling,
+            sizes_with_million,
+        )
+    except ImportError as err:
+        raise _benchmarks_missing(err) from err
+    try:
+        config = QueryScalingConfig(
+            sizes=sizes_with_million(parse_sizes(sizes), million),
+            index_types=tuple(t.strip() for t in index_types.split(",") if t.strip()),
+            queries=queries,
+            latency_queries=latency_queries,
+            k=k,
+            threads=threads,
+            ivf_nprobe=ivf_nprobe,
+            hnsw_ef_search=hnsw_ef_search,
+        )
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from err
+    result = run_query_scaling(config, show_progress=True)
+    _emit("pnpgap bench query-scaling", result, json_out, markdown_out)
+
+
+@bench_app.command("retrieval")
+def retrieval(
+    out_dir: Path = typer.Option(
+        Path("runs/bench-retrieval"), "--out", file_okay=False, help="Runs, plots, JSON."
+    ),
+    data: Path | None = typer.Option(
+        None,
+        "--data",
+        exists=True,
+        file_okay=False,
+        help="Dataset root (one folder per sequence); default: synthetic sequences.",
+    ),
+    preset: str = typer.Option("tiny", "--preset", help="tiny | cpu-small | paper."),
+    models: str = typer.Option("all", "--models", help="Comma list of compared models."),
+    slc: str = typer.Option("both", "--slc", help="both | on | off."),
+    ablation: bool = typer.Option(True, "--ablation/--no-ablation", help="Aggregator ablation."),
+    folds: str | None = typer.Option(None, "--folds", help="Held-out sequences (default all)."),
+    select_on: str = typer.Option("none", "--select-on", help="none | test (authors')."),
+    overrides: list[str] = typer.Option(
+        [], "--set", help="Trainer override section.key=value (repeatable)."
+    ),
+    device: str = typer.Option("cpu", "--device", help="cpu | cuda | auto."),
+    json_out: Path | None = typer.Option(None, "--json", dir_okay=False, help="Also write here."),
+) -> None:
+    """Recall@1 / Recall@1% of every model with and without SLC, leave-one-sequence-out.
+
+    Writes OUT/retrieval.json, OUT/retrieval.md and OUT/plots/*.png.
+
+    Examples:
+
+        pnpgap bench retrieval --preset tiny
+
+        pnpgap bench retrieval --data data/HORTO-3DLM --preset paper --device cuda
+
+        pnpgap bench retrieval --models pgap --slc both --no-ablation --set train.epochs=5
+    """
+    try:
+        _checkout_on_path()
+        from benchmarks.report import render_markdown, tables_from_result, write_json, write_text
+        from benchmarks.retrieval import RetrievalConfig, run_retrieval
+    except ImportError as err:
+        raise _benchmarks_missing(err) from err
+    kinds = _split_models(models)
+    try:
+        config = RetrievalConfig(
+            out_dir=str(out_dir),
+            preset=preset,
+            data=str(data) if data is not None else None,
+            models=kinds,
+            slc=slc,
+            ablation=ablation,
+            folds=tuple(f.strip() for f in folds.split(",")) if folds else None,
+            select_on=select_on,
+            overrides=tuple(overrides),
+            device=device,
+            show_progress=True,
+        )
+        result = run_retrieval(config)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from err
+    title = "pnpgap bench retrieval"
+    _emit(title, result, json_out, None)
+    write_json(out_dir / "retrieval.json", result)
+    md = render_markdown(title, result["machine"], tables_from_result(result))
+    write_text(out_dir / "retrieval.md", md)
+    typer.echo(f"wrote {out_dir / 'retrieval.json'}, {out_dir / 'retrieval.md'}")
+    for plot in result.get("plots", []):
+        typer.echo(f"plot {plot}")

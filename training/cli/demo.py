@@ -1,0 +1,97 @@
+"""``pnpgap demo``: the whole product on a fresh synthetic field with the shipped model."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from pnpgap_infer.cli.app import app
+
+_PRESETS = ("orchard", "cherry", "strawberry-tunnel")
+
+
+def _check_preset(value: str) -> str:
+    if value not in _PRESETS:
+        raise typer.BadParameter(f"unknown preset {value!r}; choose one of {', '.join(_PRESETS)}")
+    return value
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(
+        Path("pnpgap_demo"), "--out", file_okay=False, help="Folder for the field, map and PNGs."
+    ),
+    preset: str = typer.Option("orchard", "--preset", callback=_check_preset, help="Field type."),
+    seed: int = typer.Option(2026, "--seed", min=0, help="Field seed (not used in training)."),
+    rows: int = typer.Option(3, "--rows", min=1, max=12, help="Driven rows."),
+    revisits: int = typer.Option(3, "--revisits", min=1, max=20, help="Passes per row."),
+    azimuth_steps: int = typer.Option(
+        1800, "--azimuth-steps", min=8, max=4000, help="LiDAR columns per sweep (quick: 360)."
+    ),
+    model: Path | None = typer.Option(
+        None, "--model", dir_okay=False, help="model.onnx (default: the shipped model)."
+    ),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="onnxruntime threads."),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="Write the PNG figures."),
+    as_json: bool = typer.Option(False, "--json", help="Print the results as JSON on stdout."),
+) -> None:
+    """Synthesise a field, build its map database, run loop closures, print recall and latency.
+
+    Examples:
+
+        pnpgap demo
+
+        pnpgap demo --preset strawberry-tunnel --seed 7 --out demo_tunnel
+
+        pnpgap demo --model runs/a/model.onnx --no-plots --json
+    """
+    from pnpgap.training.demo import run_demo
+    from pnpgap.training.evaluation.report import results_table, segment_table
+
+    outcome = run_demo(
+        out,
+        preset=preset,
+        seed=seed,
+        rows=rows,
+        revisits=revisits,
+        azimuth_steps=azimuth_steps,
+        model=model,
+        threads=threads,
+        plots=plots,
+        show_progress=not as_json,
+    )
+    if as_json:
+        typer.echo(json.dumps(outcome.to_dict(), indent=2))
+        return
+    console = Console()
+    console.print(
+        f"field {preset} seed {seed}: {outcome.num_scans} scans, {outcome.num_segments} segments, "
+        f"eval window {outcome.window_frames} frames; model {outcome.model_path}"
+    )
+    console.print(results_table({"default model": outcome.result}, title="Loop closure"))
+    console.print(segment_table({"default model": outcome.result}))
+    latency = Table(title="Latency per scan (median, ms)")
+    for column in ("read", "preprocess", "descriptor", "query (top-1)"):
+        latency.add_column(column, justify="right")
+    latency.add_row(
+        *(
+            f"{value:.2f}"
+            for value in (
+                outcome.read_ms,
+                outcome.preprocess_ms,
+                outcome.descriptor_ms,
+                outcome.query_ms,
+            )
+        )
+    )
+    console.print(latency)
+    console.print(
+        f"online database top-1 agrees with the exhaustive protocol on "
+        f"{100 * outcome.online_top1_agreement:.1f}% of queries"
+    )
+    for name, path in outcome.files.items():
+        console.print(f"{name}: {path}")
