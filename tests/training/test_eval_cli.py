@@ -130,3 +130,44 @@ def test_leave_one_sequence_out_folds(tmp_path: Path, make_tiny_onnx: Callable[.
     assert both.exit_code == 2 and "not both" in both.output
     bad = CliRunner().invoke(app, ["eval", str(tmp_path / "data"), "--fold", "a"])
     assert bad.exit_code == 2 and "SEQ=MODEL" in bad.output
+
+
+def test_evaluate_models_report_matches_the_command(
+    tmp_path: Path, make_tiny_onnx: Callable[..., Path]
+) -> None:
+    """The function behind ``pnpgap eval`` returns the results the command writes as JSON."""
+    from pnpgap.training.evaluation.orchestration import (
+        ProtocolSettings,
+        evaluate_fold_models,
+        evaluate_models,
+        unique_run_names,
+    )
+
+    a = make_tiny_onnx(path=tmp_path / "a" / "model.onnx", seed=0)
+    b = make_tiny_onnx(path=tmp_path / "b" / "model.onnx", seed=1)
+    assert unique_run_names([a, b]) == ["a/model", "b/model"]
+    sequence = _write_sequence(tmp_path / "seq", count=12)
+    settings = ProtocolSettings(top_k=3, use_segments=False)
+    report = evaluate_models([sequence], [a, b], settings=settings, threads=1)
+    assert list(report.runs) == ["a/model", "b/model"]
+    assert report.sources == {"a/model": "onnx", "b/model": "onnx"}
+    result = report.runs["a/model"]["seq"]
+    assert len(result.recall_curve) == 3 and result.use_segments is False
+    assert report.mean("a/model") == pytest.approx(result.recall_at_1, nan_ok=True)
+    out_json = report.write_json(tmp_path / "r.json")
+    payload = json.loads(out_json.read_text())
+    assert payload["settings"]["top_k"] == 3 and payload["settings"]["use_segments"] is False
+    args = ["eval", str(sequence), "--model", str(a), "--model", str(b), "--top-k", "3"]
+    cli_json = tmp_path / "cli.json"
+    done = CliRunner().invoke(
+        app, [*args, "--no-segments", "--no-progress", "--json", str(cli_json)]
+    )
+    assert done.exit_code == 0, done.output
+    assert json.loads(cli_json.read_text()) == payload
+    folds = evaluate_fold_models([sequence], {"seq": b}, name="cv", settings=settings)
+    assert folds.sources == {"cv[seq]": "onnx"}
+    assert folds.runs["cv"]["seq"].recall_curve.tolist() == (
+        report.runs["b/model"]["seq"].recall_curve.tolist()
+    )
+    with pytest.raises(ValueError, match="top_k"):
+        ProtocolSettings(top_k=0)

@@ -2,20 +2,11 @@
 
 from __future__ import annotations
 
-import json
-import logging
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import typer
-from pnpgap.training.cli._torch_side import import_torch_side
 
 from pnpgap_infer.cli.app import app
-
-if TYPE_CHECKING:
-    from pnpgap.training.evaluation.runner import Embedder
-
-logger = logging.getLogger(__name__)
 
 
 def _positive(value: int | None) -> int | None:
@@ -54,29 +45,6 @@ def _folds(values: list[str]) -> list[tuple[str, Path]]:
 def _check_folds(values: list[str]) -> list[str]:
     _folds(values)
     return values
-
-
-def _load_embedder(path: Path, name: str, *, device: str, threads: int | None) -> Embedder:
-    """``.onnx`` through the torch-free runtime; anything else as a torch checkpoint."""
-    from pnpgap.training.evaluation.runner import onnx_embedder
-
-    if path.suffix == ".onnx":
-        return onnx_embedder(path, name=name, threads=threads)
-    evaluate = import_torch_side("pnpgap.training.evaluate", what=f"{path}: a torch checkpoint")
-    embedder: Embedder = evaluate.checkpoint_embedder(path, name=name, device=device)
-    return embedder
-
-
-def _unique_names(paths: list[Path]) -> list[str]:
-    """File stems as run names; clashing stems get their parent folder prepended."""
-    stems = [p.stem for p in paths]
-    return [f"{p.parent.name}/{p.stem}" if stems.count(p.stem) > 1 else p.stem for p in paths]
-
-
-def _write_json(path: Path, payload: object) -> Path:
-    from pnpgap_infer.atomic import write_text_atomic
-
-    return write_text_atomic(path, json.dumps(payload, indent=2))
 
 
 @app.command("eval")
@@ -148,88 +116,30 @@ def eval_command(
             "sequence (not both)",
             param_hint="--model",
         )
-    from pnpgap.training.evaluation.report import fold_table, print_results
-    from pnpgap.training.evaluation.runner import (
-        evaluate_folds,
-        evaluate_runs,
-        expand_sequences,
-        summarize_runs,
+    from pnpgap.training.evaluation.orchestration import (
+        ProtocolSettings,
+        evaluate_fold_models,
+        evaluate_models,
     )
     from rich.console import Console
 
     console = Console()
-    loaded = expand_sequences(sequences)
-    use_segments = not no_segments
+    settings = ProtocolSettings(
+        window_frames=window_frames, radius_m=radius_m, top_k=top_k, use_segments=not no_segments
+    )
+    common = {
+        "settings": settings,
+        "batch_size": batch_size,
+        "device": device,
+        "threads": threads,
+        "show_progress": progress,
+    }
     if fold:
-        fold_embedders = {
-            seq_name: _load_embedder(path, fold_name, device=device, threads=threads)
-            for seq_name, path in _folds(fold)
-        }
-        results = evaluate_folds(
-            loaded,
-            fold_embedders,
-            window_frames=window_frames,
-            radius_m=radius_m,
-            top_k=top_k,
-            use_segments=use_segments,
-            batch_size=batch_size,
-            show_progress=progress,
-        )
-        runs = {fold_name: results}
-        sources = {f"{fold_name}[{k}]": e.source for k, e in fold_embedders.items()}
+        report = evaluate_fold_models(sequences, dict(_folds(fold)), name=fold_name, **common)
     else:
-        paths = [*checkpoint, *model]
-        embedders = [
-            _load_embedder(path, name, device=device, threads=threads)
-            for path, name in zip(paths, _unique_names(paths), strict=True)
-        ]
-        runs = evaluate_runs(
-            embedders,
-            loaded,
-            window_frames=window_frames,
-            radius_m=radius_m,
-            top_k=top_k,
-            use_segments=use_segments,
-            batch_size=batch_size,
-            show_progress=progress,
-        )
-        sources = {e.name: e.source for e in embedders}
-    for seq in loaded:
-        console.rule(f"{seq.name} ({len(seq)} scans)")
-        print_results({run: folds[seq.name] for run, folds in runs.items()}, console=console)
-    if len(loaded) > 1:
-        console.print(fold_table(runs))
+        report = evaluate_models(sequences, [*checkpoint, *model], **common)
+    report.print(console)
     if json_path is not None:
-        payload = summarize_runs(runs, include_matches=True)
-        payload["settings"] = {
-            "window_frames": window_frames,
-            "radius_m": radius_m,
-            "top_k": top_k,
-            "use_segments": use_segments,
-            "models": sources,
-        }
-        console.print(f"wrote {_write_json(json_path, payload)}")
+        console.print(f"wrote {report.write_json(json_path)}")
     if plots is not None:
-        from pnpgap.training.evaluation.plots import (
-            plot_recall_curves,
-            plot_segment_recall,
-            plot_trajectory_matches,
-        )
-
-        for seq in loaded:
-            per_run = {run: folds[seq.name] for run, folds in runs.items()}
-            written = [
-                plot_recall_curves(per_run, plots / f"{seq.name}_recall.png", title=seq.name),
-                plot_segment_recall(per_run, plots / f"{seq.name}_segments.png", title=seq.name),
-            ]
-            for index, (run, result) in enumerate(per_run.items()):
-                written.append(
-                    plot_trajectory_matches(
-                        seq.positions,
-                        seq.segments,
-                        result,
-                        plots / f"{seq.name}_matches_{index}.png",
-                        title=f"{seq.name} {run}",
-                    )
-                )
-            console.print(f"wrote {', '.join(str(p) for p in written)}")
+        console.print(f"wrote {', '.join(str(p) for p in report.write_plots(plots))}")

@@ -2,7 +2,7 @@
 
 The model is an :class:`Embedder` (a preprocessing contract plus a batch function), so the same
 code serves an exported ONNX model (:func:`onnx_embedder`, torch-free) and a torch checkpoint
-(``training.evaluate.checkpoint_embedder``). Both paths read scans with
+(``pnpgap.training.evaluate.checkpoint_embedder``). Both paths read scans with
 :func:`pnpgap_infer.io.read_scan` and preprocess them with :func:`preprocess_scan`, so their
 numbers can only differ by the network's float error.
 """
