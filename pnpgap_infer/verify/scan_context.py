@@ -1,0 +1,359 @@
+"""Scan Context (Kim & Kim, IROS 2018): a polar height image of a scan, compared over yaw shifts.
+
+Written from the paper's description, numpy only. A scan becomes a ``(rings, sectors)`` image:
+ring ``i`` covers ranges ``[i, i + 1) * max_range_m / rings`` in the xy plane, sector ``j`` covers
+azimuths ``[j, j + 1) * 360 / sectors`` degrees counter-clockwise from +x, and each cell holds the
+maximum height of its points above the scan's lowest point (0 for an empty cell).
+
+Two images are compared column by column (cosine of the sector columns, averaged over the
+columns occupied in both) at every circular column shift; the distance is ``1 - best mean
+cosine``, in [0, 1], and the best shift gives the yaw.
+
+**Yaw convention.** ``yaw_deg`` is the yaw of the *query* sensor relative to the *place* sensor:
+rotating query coordinates by ``+yaw_deg`` about z gives place coordinates,
+``p_place = Rz(yaw) @ p_query``. So a place scan whose points are rotated by ``-yaw`` (the
+sensor turned by ``+yaw``) is matched with ``yaw_deg == +yaw``. Values lie in (-180, 180].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from ..errors import EmptyScanError, ScanFormatError
+
+__all__ = [
+    "ScanContextConfig",
+    "ScanContextIndex",
+    "ScanContextMatch",
+    "normalize_columns",
+    "ring_key",
+    "scan_context",
+    "scan_context_distance",
+    "scan_context_distances",
+    "search_scan_contexts",
+]
+
+FloatArray = npt.NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class ScanContextConfig:
+    """Shape and reach of the polar image.
+
+    Attributes:
+        num_rings: radial bins (the paper uses 20).
+        num_sectors: azimuth bins (the paper uses 60, i.e. 6 degrees each).
+        max_range_m: points farther than this in the xy plane are ignored.
+        min_points: fewer finite points within range is an :class:`EmptyScanError`.
+    """
+
+    num_rings: int = 20
+    num_sectors: int = 60
+    max_range_m: float = 80.0
+    min_points: int = 1
+
+    def __post_init__(self) -> None:
+        if self.num_rings < 1 or self.num_sectors < 2:
+            raise ValueError(
+                f"num_rings must be >= 1 and num_sectors >= 2, got {self.num_rings}, "
+                f"{self.num_sectors}"
+            )
+        if not np.isfinite(self.max_range_m) or self.max_range_m <= 0:
+            raise ValueError(f"max_range_m must be > 0, got {self.max_range_m}")
+        if self.min_points < 1:
+            raise ValueError(f"min_points must be >= 1, got {self.min_points}")
+
+    @property
+    def sector_deg(self) -> float:
+        """Angular width of one sector in degrees (the yaw resolution)."""
+        return 360.0 / self.num_sectors
+
+
+@dataclass(frozen=True)
+class ScanContextMatch:
+    """One place found by :func:`search_scan_contexts`.
+
+    Attributes:
+        row: the place's row in the searched stack.
+        distance: Scan Context distance in [0, 1] (0 = identical up to yaw).
+        yaw_deg: yaw of the query relative to the place (see the module docstring).
+    """
+
+    row: int
+    distance: float
+    yaw_deg: float
+
+
+def scan_context(
+    points: npt.ArrayLike, config: ScanContextConfig | None = None, *, source: str = "scan"
+) -> FloatArray:
+    """The ``(num_rings, num_sectors)`` float32 Scan Context of one scan in its sensor frame.
+
+    Raises:
+        ScanFormatError: not an (N, 3+) array of numbers.
+        EmptyScanError: fewer than ``config.min_points`` finite points within range.
+    """
+    config = config or ScanContextConfig()
+    array = np.asarray(points)
+    if array.ndim != 2 or array.shape[1] < 3 or array.dtype.kind not in "fiu":
+        raise ScanFormatError(
+            f"{source}: a scan must be an (N, 3+) array of numbers, got shape {array.shape} "
+            f"dtype {array.dtype}"
+        )
+    xyz = np.asarray(array[:, :3], dtype=np.float32)
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    squared = x * x + y * y
+    # NaN ranges fail the comparison, so non-finite points drop out here too.
+    inside = np.flatnonzero((squared < np.float32(config.max_range_m**2)) & np.isfinite(z))
+    if len(inside) < config.min_points:
+        raise EmptyScanError(
+            f"{source}: {len(inside)} finite points within {config.max_range_m} m, a Scan Context "
+            f"needs at least {config.min_points}"
+        )
+    x, y, z = x[inside], y[inside], z[inside]
+    rings = (np.sqrt(squared[inside]) * np.float32(config.num_rings / config.max_range_m)).astype(
+        np.intp
+    )
+    np.minimum(rings, config.num_rings - 1, out=rings)
+    turns = np.arctan2(y, x) * np.float32(config.num_sectors / (2.0 * np.pi))
+    sectors = np.floor(turns).astype(np.intp) % config.num_sectors
+    # Heights above the lowest point are >= 0, so 0 can mark an empty cell.
+    image = np.zeros(config.num_rings * config.num_sectors, dtype=np.float32)
+    np.maximum.at(image, rings * config.num_sectors + sectors, z - z.min())
+    return image.reshape(config.num_rings, config.num_sectors)
+
+
+def ring_key(context: npt.ArrayLike) -> FloatArray:
+    """Rotation-invariant key: the fraction of occupied sectors per ring, ``(..., num_rings)``."""
+    image = np.asarray(context)
+    return np.asarray((image > 0).mean(axis=-1), dtype=np.float32)
+
+
+def normalize_columns(contexts: npt.ArrayLike) -> FloatArray:
+    """Scan Contexts with every sector column scaled to unit L2 norm (empty columns stay 0).
+
+    The distance only looks at column directions, so stores may keep this form (it also gives
+    the ring key, as occupancy is unchanged) and pass ``normalized=True`` to the distances.
+    """
+    images = np.asarray(contexts, dtype=np.float32)
+    norms = np.sqrt(np.einsum("...rs,...rs->...s", images, images))[..., np.newaxis, :]
+    return np.asarray(images / np.maximum(norms, np.float32(1e-12)), dtype=np.float32)
+
+
+def _shift_scores(
+    query: npt.ArrayLike, places: npt.ArrayLike, normalized: bool
+) -> tuple[npt.NDArray[np.float32], int]:
+    """Distance of the query to each place at every column shift: ``(K, sectors)``.
+
+    Entry ``[k, s]`` compares query column ``j`` with place column ``j + s`` (mod sectors),
+    for all ``j`` at once through one matrix product with the shifted query.
+    """
+    q = np.asarray(query, dtype=np.float32)
+    c = np.asarray(places, dtype=np.float32)
+    if c.ndim == 2:
+        c = c[np.newaxis]
+    if q.ndim != 2 or c.ndim != 3 or c.shape[1:] != q.shape:
+        raise ValueError(
+            f"Scan Contexts must share one (rings, sectors) shape: query {q.shape}, places "
+            f"{c.shape}"
+        )
+    if not normalized:
+        q, c = normalize_columns(q), normalize_columns(c)
+    rings, sectors = q.shape
+    # windows[:, t, m] = q[:, (t + m) % sectors]; the query shifted by s is window t = sectors - s.
+    doubled = np.concatenate([q, q], axis=1)
+    windows = np.lib.stride_tricks.sliding_window_view(doubled, sectors, axis=1)
+    shifted = windows[:, sectors:0:-1].transpose(1, 0, 2).reshape(sectors, rings * sectors)
+    cosine_sums = c.reshape(len(c), -1) @ shifted.T
+    q_mask = (q.any(axis=0)).astype(np.float32)
+    c_mask = (c.any(axis=1)).astype(np.float32)
+    mask_windows = np.lib.stride_tricks.sliding_window_view(np.tile(q_mask, 2), sectors)
+    overlap = c_mask @ mask_windows[sectors:0:-1].T
+    mean_cosine = np.divide(
+        cosine_sums, overlap, out=np.zeros_like(cosine_sums), where=overlap > 0.5
+    )
+    return 1.0 - np.clip(mean_cosine, 0.0, 1.0), sectors
+
+
+def _yaw_of_shift(shift: npt.NDArray[np.int64], sectors: int) -> npt.NDArray[np.float64]:
+    yaw = shift * (360.0 / sectors)
+    return np.where(yaw > 180.0, yaw - 360.0, yaw)
+
+
+def scan_context_distances(
+    query: npt.ArrayLike, places: npt.ArrayLike, *, normalized: bool = False
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Distances and yaws of one query Scan Context against K stored ones.
+
+    Args:
+        query: ``(rings, sectors)`` Scan Context of the query.
+        places: ``(K, rings, sectors)`` stored Scan Contexts (or one ``(rings, sectors)``).
+        normalized: both inputs already went through :func:`normalize_columns` (faster).
+
+    Returns:
+        ``(distances, yaws_deg)``, each ``(K,)`` float64: the distance in [0, 1] at the best
+        column shift and the yaw of the query relative to each place (module docstring).
+    """
+    scores, sectors = _shift_scores(query, places, normalized)
+    best = np.argmin(scores, axis=1)
+    distances = scores[np.arange(len(scores)), best].astype(np.float64)
+    return distances, _yaw_of_shift(best, sectors)
+
+
+def scan_context_distance(query: npt.ArrayLike, place: npt.ArrayLike) -> tuple[float, float]:
+    """``(distance in [0, 1], yaw_deg)`` of one query Scan Context against one place."""
+    distances, yaws = scan_context_distances(query, np.asarray(place)[np.newaxis])
+    return float(distances[0]), float(yaws[0])
+
+
+def search_scan_contexts(
+    query: npt.ArrayLike,
+    contexts: npt.ArrayLike,
+    *,
+    k: int = 1,
+    ring_keys: npt.ArrayLike | None = None,
+    num_candidates: int | None = None,
+    allowed: npt.ArrayLike | None = None,
+    chunk: int = 4096,
+) -> list[ScanContextMatch]:
+    """Best ``k`` places for a query among a whole stack of Scan Contexts, closest first.
+
+    Args:
+        query: ``(rings, sectors)`` Scan Context of the query.
+        contexts: ``(M, rings, sectors)`` stored Scan Contexts.
+        k: at most this many matches.
+        ring_keys: ``(M, rings)`` keys of ``contexts`` (computed when omitted).
+        num_candidates: ``None`` for the exhaustive search; otherwise the paper's prefilter:
+            only the ``num_candidates`` places nearest in ring key (L2) are compared.
+        allowed: ``(M,)`` boolean mask of the places that may be returned.
+        chunk: places compared per vectorised block (bounds memory).
+
+    Returns:
+        Up to ``k`` :class:`ScanContextMatch`, by increasing distance.
+    """
+    stack = np.asarray(contexts)
+    if stack.ndim != 3:
+        raise ValueError(f"contexts must be (M, rings, sectors), got shape {stack.shape}")
+    if k < 1 or chunk < 1:
+        raise ValueError(f"k and chunk must be >= 1, got {k}, {chunk}")
+    rows = np.arange(len(stack))
+    if allowed is not None:
+        mask = np.asarray(allowed, dtype=bool).reshape(-1)
+        if mask.shape != (len(stack),):
+            raise ValueError(f"allowed must be {len(stack)} booleans, got shape {mask.shape}")
+        rows = rows[mask]
+    if num_candidates is not None:
+        if num_candidates < 1:
+            raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
+        keys = ring_key(stack) if ring_keys is None else np.asarray(ring_keys)
+        gaps = np.linalg.norm(keys[rows] - ring_key(query), axis=1)
+        if len(rows) > num_candidates:
+            rows = rows[np.argpartition(gaps, num_candidates - 1)[:num_candidates]]
+    if not len(rows):
+        return []
+    distances = np.empty(len(rows))
+    yaws = np.empty(len(rows))
+    for start in range(0, len(rows), chunk):
+        part = rows[start : start + chunk]
+        distances[start : start + len(part)], yaws[start : start + len(part)] = (
+            scan_context_distances(query, stack[part])
+        )
+    order = np.argsort(distances, kind="stable")[:k]
+    return [
+        ScanContextMatch(row=int(rows[i]), distance=float(distances[i]), yaw_deg=float(yaws[i]))
+        for i in order
+    ]
+
+
+class ScanContextIndex:
+    """A growable stack of Scan Contexts with their ring keys: the handcrafted baseline database.
+
+    ``add`` appends one scan (or a precomputed context); ``search`` finds the nearest places
+    among those added, optionally skipping the most recent ones like ``PlaceDatabase.search``.
+    """
+
+    def __init__(self, config: ScanContextConfig | None = None, capacity: int = 1024) -> None:
+        self.config = config or ScanContextConfig()
+        shape = (self.config.num_rings, self.config.num_sectors)
+        self._contexts = np.zeros((max(capacity, 1), *shape), dtype=np.float32)
+        self._keys = np.zeros((max(capacity, 1), shape[0]), dtype=np.float32)
+        self._count = 0
+
+    def __len__(self) -> int:
+        return self._count
+
+    @property
+    def contexts(self) -> FloatArray:
+        """The stored ``(M, rings, sectors)`` Scan Contexts (a view)."""
+        return self._contexts[: self._count]
+
+    def describe(self, points: npt.ArrayLike, *, source: str = "scan") -> FloatArray:
+        """Scan Context of a raw scan with this index's configuration."""
+        return scan_context(points, self.config, source=source)
+
+    def add(self, points: npt.ArrayLike, *, source: str = "scan") -> int:
+        """Add one raw (N, 3+) scan; returns its row."""
+        return self.add_context(self.describe(points, source=source))
+
+    def add_context(self, context: npt.ArrayLike) -> int:
+        """Add one precomputed ``(rings, sectors)`` Scan Context; returns its row."""
+        image = np.asarray(context, dtype=np.float32)
+        if image.shape != self._contexts.shape[1:]:
+            raise ValueError(
+                f"Scan Context must have shape {self._contexts.shape[1:]}, got {image.shape}"
+            )
+        if self._count == len(self._contexts):
+            self._contexts = np.concatenate([self._contexts, np.zeros_like(self._contexts)])
+            self._keys = np.concatenate([self._keys, np.zeros_like(self._keys)])
+        self._contexts[self._count] = image
+        self._keys[self._count] = ring_key(image)
+        self._count += 1
+        return self._count - 1
+
+    def query(
+        self,
+        points: npt.ArrayLike,
+        k: int = 1,
+        *,
+        exclude_recent: int = 0,
+        num_candidates: int | None = None,
+    ) -> list[ScanContextMatch]:
+        """Nearest stored places to a raw (N, 3+) scan; see :meth:`query_context`."""
+        return self.query_context(
+            self.describe(points, source="query"),
+            k,
+            exclude_recent=exclude_recent,
+            num_candidates=num_candidates,
+        )
+
+    def query_context(
+        self,
+        context: npt.ArrayLike,
+        k: int = 1,
+        *,
+        exclude_recent: int = 0,
+        num_candidates: int | None = None,
+    ) -> list[ScanContextMatch]:
+        """Nearest stored places to a ``(rings, sectors)`` Scan Context, closest first.
+
+        Args:
+            context: the query's Scan Context.
+            k: at most this many matches.
+            exclude_recent: skip the last N added places (the robot's own recent frames).
+            num_candidates: ring-key prefilter size (``None``: exhaustive search).
+        """
+        if exclude_recent < 0:
+            raise ValueError(f"exclude_recent must be >= 0, got {exclude_recent}")
+        stop = self._count - exclude_recent
+        if stop <= 0:
+            return []
+        return search_scan_contexts(
+            context,
+            self._contexts[:stop],
+            k=k,
+            ring_keys=self._keys[:stop],
+            num_candidates=num_candidates,
+        )

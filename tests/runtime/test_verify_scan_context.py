@@ -1,0 +1,153 @@
+"""Scan Context: identical scans, rotated scans, yaw sign, search helpers, the KITTI scan."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from pnpgap_infer.errors import EmptyScanError, ScanFormatError
+from pnpgap_infer.io import read_scan
+from pnpgap_infer.verify import (
+    ScanContextConfig,
+    ScanContextIndex,
+    ring_key,
+    scan_context,
+    scan_context_distance,
+    scan_context_distances,
+    search_scan_contexts,
+)
+
+
+def _rotate(points: npt.NDArray[np.float32], yaw_deg: float) -> npt.NDArray[np.float32]:
+    yaw = np.deg2rad(yaw_deg)
+    rotation = np.array(
+        [[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
+    )
+    return (points[:, :3].astype(np.float64) @ rotation.T).astype(np.float32)
+
+
+def _field(seed: int, count: int = 6000) -> npt.NDArray[np.float32]:
+    """An asymmetric scene: ground plus a few trees of different heights at random places."""
+    rng = np.random.default_rng(seed)
+    ground = np.column_stack(
+        [rng.uniform(-40, 40, count), rng.uniform(-40, 40, count), rng.normal(0, 0.05, count)]
+    )
+    trees = []
+    for _ in range(12):
+        centre = rng.uniform(-30, 30, 2)
+        height = rng.uniform(1.0, 6.0)
+        n = 300
+        trees.append(
+            np.column_stack(
+                [
+                    centre[0] + rng.normal(0, 0.4, n),
+                    centre[1] + rng.normal(0, 0.4, n),
+                    rng.uniform(0, height, n),
+                ]
+            )
+        )
+    return np.concatenate([ground, *trees]).astype(np.float32)
+
+
+def test_identical_scans_have_distance_zero(synthetic_points: npt.NDArray[np.float32]) -> None:
+    context = scan_context(synthetic_points)
+    assert context.shape == (20, 60) and context.dtype == np.float32
+    distance, yaw = scan_context_distance(context, context)
+    assert distance == pytest.approx(0.0, abs=1e-6)
+    assert yaw == 0.0
+
+
+def test_cells_hold_max_height_above_lowest_point() -> None:
+    config = ScanContextConfig(num_rings=2, num_sectors=4, max_range_m=10.0)
+    points = np.array(
+        [[1.0, 0.1, -1.0], [1.0, 0.2, 0.5], [-6.0, 0.1, 2.0], [0.0, -7.0, 0.0], [50, 0, 9]]
+    )
+    context = scan_context(points, config)
+    expected = np.zeros((2, 4), dtype=np.float32)
+    expected[0, 0] = 1.5  # 0.5 - (-1.0); the point at 50 m is out of range
+    expected[1, 1] = 3.0  # azimuth ~179 deg falls in sector 1 (90..180 deg)
+    expected[1, 3] = 1.0  # azimuth 270 deg
+    np.testing.assert_allclose(context, expected)
+    np.testing.assert_allclose(ring_key(context), [0.25, 0.5])
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 30.0, -48.0, 90.0, 137.0, -179.0])
+def test_rotated_copy_recovers_yaw_within_one_sector(yaw_deg: float) -> None:
+    place = _field(3)
+    # The query sensor is turned by +yaw: its coordinates are the place's rotated by -yaw.
+    query = _rotate(place, -yaw_deg)
+    distance, yaw = scan_context_distance(scan_context(query), scan_context(place))
+    error = (yaw - yaw_deg + 180.0) % 360.0 - 180.0
+    assert abs(error) <= 6.0
+    assert distance < 0.1
+    assert -180.0 < yaw <= 180.0
+
+
+def test_other_place_is_farther_than_rotated_copy() -> None:
+    place, other = _field(3), _field(4)
+    query = scan_context(_rotate(place, -70.0))
+    stack = np.stack([scan_context(other), scan_context(place)])
+    distances, _ = scan_context_distances(query, stack)
+    assert distances[1] < distances[0]
+    assert distances.min() >= 0.0 and distances.max() <= 1.0
+
+
+def test_batched_equals_single_and_brute_force() -> None:
+    rng = np.random.default_rng(0)
+    places = rng.uniform(0, 3, (25, 20, 60)).astype(np.float32) * (rng.random((25, 20, 60)) > 0.4)
+    query = places[5]
+    distances, yaws = scan_context_distances(query, places)
+    for i in (0, 5, 24):
+        single = scan_context_distance(query, places[i])
+        assert distances[i] == pytest.approx(single[0], abs=1e-6) and yaws[i] == single[1]
+    # Brute-force reference for one place: every shift, columns occupied in both.
+    q, c = query.astype(np.float64), places[7].astype(np.float64)
+    best = []
+    for shift in range(60):
+        rolled = np.roll(c, -shift, axis=1)
+        both = (np.linalg.norm(q, axis=0) > 0) & (np.linalg.norm(rolled, axis=0) > 0)
+        cos = (q * rolled).sum(0)[both] / (
+            np.linalg.norm(q, axis=0)[both] * np.linalg.norm(rolled, axis=0)[both]
+        )
+        best.append(1.0 - cos.mean())
+    assert distances[7] == pytest.approx(min(best), abs=1e-6)
+
+
+def test_search_exhaustive_and_ring_key_prefilter() -> None:
+    index = ScanContextIndex()
+    for seed in range(10):
+        index.add(_field(100 + seed))
+    query = _rotate(_field(104), -25.0)
+    for num_candidates in (None, 3):
+        matches = index.query(query, k=2, num_candidates=num_candidates)
+        assert matches[0].row == 4
+        assert abs(matches[0].yaw_deg - 24.0) <= 6.0
+        assert matches[0].distance <= matches[1].distance
+    assert index.query(query, exclude_recent=10) == []
+    assert index.query(query, k=1, exclude_recent=6)[0].row != 4
+    mask = np.ones(10, dtype=bool)
+    mask[4] = False
+    found = search_scan_contexts(scan_context(query), index.contexts, k=1, allowed=mask)
+    assert found[0].row != 4
+
+
+def test_bad_input_is_one_clear_error() -> None:
+    with pytest.raises(ScanFormatError, match=r"my.bin.*\(N, 3\+\)"):
+        scan_context(np.zeros((10, 2)), source="my.bin")
+    with pytest.raises(EmptyScanError, match=r"within 80\.0 m"):
+        scan_context(np.full((5, 3), 500.0))
+    with pytest.raises(ValueError, match="share one"):
+        scan_context_distances(np.zeros((20, 60)), np.zeros((3, 20, 30)))
+
+
+def test_kitti_scan_yaw(kitti_scan_path: Path) -> None:
+    points = read_scan(kitti_scan_path)
+    place = scan_context(points)
+    assert (place > 0).mean() > 0.3  # a real HDL-64 scan fills most cells
+    for yaw_deg in (12.0, -75.0, 160.0):
+        distance, yaw = scan_context_distance(scan_context(_rotate(points, -yaw_deg)), place)
+        assert abs((yaw - yaw_deg + 180.0) % 360.0 - 180.0) <= 6.0
+        assert distance < 0.15
