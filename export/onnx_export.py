@@ -7,18 +7,17 @@ Exporter: the TorchScript exporter (``dynamo=False``), pinned. With torch 2.13 /
 the dynamo exporter turned the point count into a constant (the aggregator's ``float(n)``
 specialises it) and produced opset 18 that would not convert down to our pinned opset 17.
 
-Speed (issue 6): for PGAPNet the per-point MLP is exported as 1x1 ``Conv`` over (B, C, N, 1)
-instead of ``Gemm`` over (B*N, C). Same maths; onnxruntime runs it as blocked NCHWc convolutions
-with bias and ReLU fused into the kernel, about 20% faster per scan on a Zen 4 CPU than the
-Gemm + bias-broadcast + ReLU passes over 10k x 128 activations (see docs/readme/export.md).
+Speed: for PGAPNet the per-point MLP is exported as 1x1 ``Conv`` over (B, C, N, 1) instead of
+``Gemm`` over (B*N, C). Same maths; onnxruntime runs it as blocked NCHWc convolutions with bias
+and ReLU fused into the kernel, about 20% faster per scan on a Zen 4 CPU than the Gemm +
+bias-broadcast + ReLU passes over 10k x 128 activations. The pooling is the model's own
+aggregator module (``pnpgap.training.models.aggregators``), traced as it is.
 """
 
 from __future__ import annotations
 
 import copy
 import logging
-import os
-import tempfile
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,15 +25,14 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from pnpgap.training.models.aggregators import GAP, GAPPFI, PFI
 from pnpgap.training.models.pgap_net import PGAPNet
 from torch import nn
 
 from pnpgap_infer import __version__
-from pnpgap_infer.atomic import publish_mode
+from pnpgap_infer.atomic import atomic_path
 from pnpgap_infer.contract import INPUT_NAME, ONNX_OPSET, OUTPUT_NAME, PreprocessConfig
 from pnpgap_infer.errors import ModelContractError
-from pnpgap_infer.meta import PRECISIONS, ModelMeta, file_sha256, write_model_meta
+from pnpgap_infer.meta import ModelMeta, file_sha256, write_model_meta
 
 from .verify import PARITY_TOLERANCE, verify_export
 
@@ -119,7 +117,7 @@ class _ChannelsMajorPGAP(nn.Module):
     """PGAPNet re-laid out for onnxruntime: the per-point MLP as 1x1 Conv over (B, C, N, 1).
 
     Uses the folded Linear weights unchanged (reshaped) and the model's own aggregator and fc,
-    so any aggregator of the registry is exported with its exact maths.
+    so every aggregator of the registry is exported with the training code's maths.
     """
 
     def __init__(self, net: PGAPNet, linears: Sequence[nn.Linear]) -> None:
@@ -139,28 +137,9 @@ class _ChannelsMajorPGAP(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """points (B, N, 3) -> descriptors (B, d), unit L2 norm."""
         features = self.mlp(points.transpose(1, 2).unsqueeze(-1)).squeeze(-1)  # (B, c, N)
-        descriptors: torch.Tensor = self.fc(self._pool(features))
+        pooled = self.aggregator(features.transpose(1, 2))  # (B, N, c) as in training
+        descriptors: torch.Tensor = self.fc(pooled)
         return F.normalize(descriptors, p=2.0, dim=-1, eps=1e-12)
-
-    def _pool(self, features: torch.Tensor) -> torch.Tensor:
-        """The aggregator on channel-major features (B, c, N).
-
-        GAP and the Gram are written here with the point count taken from the tensor's shape:
-        the training code's ``float(n)`` would be frozen to the trace's N by the exporter. The
-        parity check (which includes a non-default N) guards that both agree.
-        """
-        b, c, n = features.shape
-        if isinstance(self.aggregator, GAP):
-            return features.mean(dim=2)
-        if isinstance(self.aggregator, PFI | GAPPFI):
-            divisor = self.aggregator.gram_divisor
-            gram = torch.bmm(features, features.transpose(1, 2))  # (B, c, c) = F^T F
-            gram = gram / (n if divisor is None else divisor)
-            if isinstance(self.aggregator, PFI):
-                return gram.reshape(b, c * c)
-            return torch.cat([features.mean(dim=2), gram.reshape(b, c * c)], dim=1)
-        pooled: torch.Tensor = self.aggregator(features.transpose(1, 2))  # GeM, MAC: N-free
-        return pooled
 
 
 def _pgap_linears(net: PGAPNet) -> list[nn.Linear] | None:
@@ -263,8 +242,8 @@ def export_descriptor(
         slc_trained: whether the SLC head was used in training.
         checkpoint_sha256: hash of the source checkpoint, if any.
         opset: ONNX opset (pinned in the contract).
-        precision: only ``"fp32"``; reduced precision is not shipped (issue 5: never silently
-            worse than fp32).
+        precision: only ``"fp32"``; int8 is derived from the fp32 file by
+            :func:`pnpgap.export.quantize.quantize_int8`, which checks its recall.
         extra: more JSON-ready facts for the sidecar (e.g. model hyper-parameters).
 
     Returns:
@@ -277,28 +256,20 @@ def export_descriptor(
     """
     out_path = Path(out_path)
     if precision not in EXPORT_PRECISIONS:
-        known = f"{list(PRECISIONS)} are sidecar values; this exporter writes {EXPORT_PRECISIONS}"
-        raise ValueError(f"precision {precision!r} is not supported ({known})")
+        raise ValueError(
+            f"precision {precision!r} is not written by the exporter (it writes "
+            f"{list(EXPORT_PRECISIONS)}; int8 comes from quantize_int8)"
+        )
     if out_path.suffix != ".onnx":
         raise ValueError(f"{out_path}: the model file must end in .onnx (its sidecar is .json)")
     reference = copy.deepcopy(descriptor).eval()
     module, facts = prepare_for_export(reference)
     descriptor_dim = _descriptor_dim(reference, preprocess.num_points)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp_name = tempfile.mkstemp(
-        prefix=f".{out_path.stem}.", suffix=".onnx", dir=out_path.parent
-    )
-    os.close(handle)
-    temp_path = Path(temp_name)
-    try:
+    with atomic_path(out_path, suffix=".onnx") as temp_path:
         _trace_to_onnx(module, temp_path, opset)
         _finish_graph(temp_path, descriptor_dim, facts)
         parity = verify_export(reference, temp_path, num_points=preprocess.num_points)
-        publish_mode(temp_path)
-        os.replace(temp_path, out_path)
-    except BaseException:
-        temp_path.unlink(missing_ok=True)
-        raise
     meta = ModelMeta(
         descriptor_dim=descriptor_dim,
         num_points=preprocess.num_points,

@@ -5,7 +5,7 @@ uint8 calibrated on real scans); the Gram, the FC and the normalisation stay fp3
 runs the convolutions with VNNI int8 kernels: about 1.45x less CPU per scan than fp32 on the
 2-core Zen 4 used for development (random-init PGAPNet, 20 x 10k points).
 
-Issue 5: a reduced-precision model must never be silently worse. Recall@1 of the fp32 and int8
+A reduced-precision model must never be silently worse. Recall@1 of the fp32 and int8
 models is measured on a held-out sequence with the paper's protocol; a drop of more than
 ``max_drop_pp`` percentage points is an error and no int8 file is left behind.
 """
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from pnpgap_infer.atomic import publish_mode
+from pnpgap_infer.atomic import atomic_path
 from pnpgap_infer.contract import INPUT_NAME
 from pnpgap_infer.errors import DatasetError, ModelContractError
 from pnpgap_infer.meta import (
@@ -136,7 +135,7 @@ def quantize_int8(
     """Write an int8 copy of ``fp32_path`` if its Recall@1 on ``held_out`` stays within bounds.
 
     Args:
-        fp32_path: an fp32 ``model.onnx`` written by :func:`export.onnx_export.export_descriptor`.
+        fp32_path: an fp32 ``model.onnx`` written by :func:`pnpgap.export.onnx_export.export_descriptor`.
         held_out: a sequence folder not used in training (any format ``load_sequence`` reads).
         out_path: the int8 file; default ``<stem>.int8.onnx`` beside ``fp32_path``.
         calibration: sequence whose scans set the activation ranges; default ``held_out``
@@ -171,61 +170,56 @@ def quantize_int8(
     sequence = load_sequence(held_out)
     scans = _calibration_scans(Path(calibration or held_out), meta)
 
-    target.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp_name = tempfile.mkstemp(
-        prefix=f".{target.stem}.", suffix=".onnx", dir=target.parent
-    )
-    os.close(handle)
-    temp = Path(temp_name)
+    # The temporary int8 file gets a sidecar of its own so the runtime can load it for the
+    # recall check; that sidecar is removed whatever happens, the final one is written after.
+    temp_sidecar: Path | None = None
     try:
-        _quantize(fp32_path, temp, scans)
-        int8_meta = dataclasses.replace(
-            meta,
-            precision="int8",
-            onnx_sha256=file_sha256(temp),
-            parity_max_abs_error=None,
-            extra={**meta.extra, "quantized_from_onnx_sha256": meta.onnx_sha256},
-        )
-        write_model_meta(int8_meta, temp)
-        fp32_run = onnx_embedder(fp32_path, threads=1)
-        int8_run = onnx_embedder(temp, threads=1)
-        fp32_desc = compute_descriptors(sequence, fp32_run, show_progress=show_progress)
-        int8_desc = compute_descriptors(sequence, int8_run, show_progress=show_progress)
-        fp32_result = evaluate_sequence(sequence, fp32_run, descriptors=fp32_desc)
-        int8_result = evaluate_sequence(sequence, int8_run, descriptors=int8_desc)
-        if fp32_result.num_counted == 0:
-            raise DatasetError(
-                f"{held_out}: no query of the held-out sequence has a true match within the "
-                "protocol radius, so int8 recall cannot be checked; use another sequence"
+        with atomic_path(target, suffix=".onnx") as temp:
+            temp_sidecar = meta_path_for(temp)
+            _quantize(fp32_path, temp, scans)
+            int8_meta = dataclasses.replace(
+                meta,
+                precision="int8",
+                onnx_sha256=file_sha256(temp),
+                parity_max_abs_error=None,
+                extra={**meta.extra, "quantized_from_onnx_sha256": meta.onnx_sha256},
             )
-        drop_pp = (fp32_result.recall_at_1 - int8_result.recall_at_1) * 100.0
-        max_abs = float(np.abs(fp32_desc - int8_desc).max())
-        if drop_pp > max_drop_pp:
-            raise ModelContractError(
-                f"{target}: int8 Recall@1 {int8_result.recall_at_1:.2%} on {sequence.name} is "
-                f"{drop_pp:.2f} points below fp32 {fp32_result.recall_at_1:.2%} (limit "
-                f"{max_drop_pp:.2f}); the int8 model was not kept, use the fp32 one"
-            )
-        final_meta = dataclasses.replace(
-            int8_meta,
-            extra={
-                **int8_meta.extra,
-                "held_out_sequence": sequence.name,
-                "held_out_queries": fp32_result.num_counted,
-                "recall_at_1_fp32": fp32_result.recall_at_1,
-                "recall_at_1_int8": int8_result.recall_at_1,
-                "recall_drop_pp": drop_pp,
-                "max_abs_error_vs_fp32": max_abs,
-            },
-        )
-        publish_mode(temp)
-        os.replace(temp, target)
-        meta_path_for(temp).unlink(missing_ok=True)
-        write_model_meta(final_meta, target)
-    except BaseException:
-        temp.unlink(missing_ok=True)
-        meta_path_for(temp).unlink(missing_ok=True)
-        raise
+            write_model_meta(int8_meta, temp)
+            fp32_run = onnx_embedder(fp32_path, threads=1)
+            int8_run = onnx_embedder(temp, threads=1)
+            fp32_desc = compute_descriptors(sequence, fp32_run, show_progress=show_progress)
+            int8_desc = compute_descriptors(sequence, int8_run, show_progress=show_progress)
+            fp32_result = evaluate_sequence(sequence, fp32_run, descriptors=fp32_desc)
+            int8_result = evaluate_sequence(sequence, int8_run, descriptors=int8_desc)
+            if fp32_result.num_counted == 0:
+                raise DatasetError(
+                    f"{held_out}: no query of the held-out sequence has a true match within the "
+                    "protocol radius, so int8 recall cannot be checked; use another sequence"
+                )
+            drop_pp = (fp32_result.recall_at_1 - int8_result.recall_at_1) * 100.0
+            max_abs = float(np.abs(fp32_desc - int8_desc).max())
+            if drop_pp > max_drop_pp:
+                raise ModelContractError(
+                    f"{target}: int8 Recall@1 {int8_result.recall_at_1:.2%} on {sequence.name} "
+                    f"is {drop_pp:.2f} points below fp32 {fp32_result.recall_at_1:.2%} (limit "
+                    f"{max_drop_pp:.2f}); the int8 model was not kept, use the fp32 one"
+                )
+    finally:
+        if temp_sidecar is not None:
+            temp_sidecar.unlink(missing_ok=True)
+    final_meta = dataclasses.replace(
+        int8_meta,
+        extra={
+            **int8_meta.extra,
+            "held_out_sequence": sequence.name,
+            "held_out_queries": fp32_result.num_counted,
+            "recall_at_1_fp32": fp32_result.recall_at_1,
+            "recall_at_1_int8": int8_result.recall_at_1,
+            "recall_drop_pp": drop_pp,
+            "max_abs_error_vs_fp32": max_abs,
+        },
+    )
+    write_model_meta(final_meta, target)
     logger.info(
         "int8 %s: Recall@1 %.3f vs fp32 %.3f",
         target,

@@ -5,6 +5,8 @@ Robot software uses :class:`PlaceRecognizer`; everything else here supports it.
 
 from __future__ import annotations
 
+from importlib.metadata import PackageNotFoundError, version
+
 from .contract import DESCRIPTOR_DIM, INPUT_NAME, NUM_POINTS, OUTPUT_NAME, PreprocessConfig
 from .errors import (
     DatasetError,
@@ -20,7 +22,11 @@ from .index import Match
 from .preprocess import preprocess_batch, preprocess_scan
 from .recognizer import PlaceRecognizer
 
-__version__ = "0.1.0"
+try:
+    # One source of truth: the version pip recorded from pyproject.toml.
+    __version__ = version("pnpgap")
+except PackageNotFoundError:  # run from a source tree that was never installed
+    __version__ = "0+unknown"
 
 __all__ = [
     "DESCRIPTOR_DIM",

@@ -1,8 +1,10 @@
 """Atomic file writes: the one implementation every writer of pnpgap uses.
 
 A crash mid-write must never leave a half-written model, database, checkpoint or figure, so
-every file is written to a temporary name in the same folder, flushed to disk, and renamed
-over the target with ``os.replace`` (atomic on POSIX and Windows).
+every file is written to a temporary name in the same folder, flushed to disk, renamed over
+the target with ``os.replace`` (atomic on POSIX and Windows), and then the folder itself is
+synced so that the rename survives a power cut (on POSIX a rename lives in the directory entry,
+which ``fsync`` of the file alone does not write).
 """
 
 from __future__ import annotations
@@ -13,7 +15,13 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_path", "publish_mode", "write_bytes_atomic", "write_text_atomic"]
+__all__ = [
+    "atomic_path",
+    "fsync_directory",
+    "publish_mode",
+    "write_bytes_atomic",
+    "write_text_atomic",
+]
 
 
 def publish_mode(path: str | Path) -> None:
@@ -27,9 +35,29 @@ def publish_mode(path: str | Path) -> None:
     os.chmod(path, 0o666 & ~umask)
 
 
+def fsync_directory(path: str | Path) -> None:
+    """Flush a folder's entries (renames, new files) to disk; a no-op where folders cannot be
+    opened (Windows, some network file systems)."""
+    if os.name == "nt":
+        return
+    try:
+        handle = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(handle)
+    except OSError:
+        pass
+    finally:
+        os.close(handle)
+
+
 @contextmanager
 def atomic_path(path: str | Path, *, suffix: str = ".tmp") -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it replaces ``path``, else it is removed.
+
+    On success the temporary file is fsynced, given :func:`publish_mode` permissions, renamed
+    over ``path`` and the folder is fsynced (:func:`fsync_directory`).
 
     For writers that want a file name (``torch.save``, ``faiss.write_index``, ``savefig``).
     ``suffix`` lets libraries that infer the format from the extension see the right one.
@@ -47,6 +75,7 @@ def atomic_path(path: str | Path, *, suffix: str = ".tmp") -> Iterator[Path]:
             os.fsync(written.fileno())
         publish_mode(temp)
         os.replace(temp, target)
+        fsync_directory(target.parent)
     finally:
         temp.unlink(missing_ok=True)
 

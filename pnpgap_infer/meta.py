@@ -46,7 +46,8 @@ logger = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 SUPPORTED_FORMAT_VERSIONS = (1,)
-PRECISIONS = ("fp32", "fp16", "int8")
+#: Precisions an exporter writes: fp32 (``pnpgap export``) and int8 (``--precision int8``).
+PRECISIONS = ("fp32", "int8")
 _SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 _HASH_CHUNK_BYTES = 1 << 20
 
@@ -66,7 +67,7 @@ class ModelMeta:
         metric: descriptor similarity (``"inner_product"`` on unit vectors).
         model_kind: registry name of the descriptor network (``"pgap"``, ...).
         slc_trained: whether the SLC head was used in training (it is never in the ONNX file).
-        precision: ``"fp32"``, ``"fp16"`` or ``"int8"``.
+        precision: ``"fp32"`` or ``"int8"`` (the two an exporter writes).
         onnx_sha256: sha256 of the ONNX file this sidecar describes (checked on load).
         checkpoint_sha256: sha256 of the checkpoint it was exported from, if any.
         pnpgap_version: version of pnpgap that wrote the file.
@@ -286,11 +287,6 @@ def write_model_meta(meta: ModelMeta, onnx_path: str | Path) -> Path:
     """
     sidecar = meta_path_for(onnx_path)
     text = json.dumps(meta.to_dict(), indent=2, sort_keys=False) + "\n"
-    atomic_write_bytes(sidecar, text.encode("utf-8"))
+    write_bytes_atomic(sidecar, text.encode("utf-8"))
     logger.debug("wrote model sidecar %s", sidecar)
     return sidecar
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (kept for callers of this module)."""
-    write_bytes_atomic(path, data)

@@ -126,3 +126,14 @@ def tiny_checkpoint_for_packaging(tmp_path: Path) -> Path:
         epoch=0,
         metrics={},
     )
+
+
+def test_version_comes_from_the_installed_metadata() -> None:
+    """``__version__`` is what pip recorded from pyproject.toml, never a second hand-kept copy."""
+    from importlib.metadata import version
+
+    import pnpgap_infer
+
+    assert pnpgap_infer.__version__ == version("pnpgap")
+    text = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text(encoding="utf-8")
+    assert f'version = "{pnpgap_infer.__version__}"' in text

@@ -8,6 +8,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ..errors import ScanFormatError
+from ..hints import needs
 from ._common import as_points, require_file
 
 __all__ = ["read_pcd"]
@@ -25,7 +26,7 @@ def read_pcd(path: str | Path) -> npt.NDArray[np.float32]:
         (N, 3) or (N, 4) float32: x, y, z[, intensity].
 
     Raises:
-        ImportError: ``pypcd4`` is not installed (``pip install 'pnpgap[pcd]'``).
+        ImportError: ``pypcd4`` is not installed (``pip install -e '.[pcd]'`` in the repository).
         ScanFormatError: missing file, bad header, no x/y/z fields, truncated data.
         EmptyScanError: the file holds no points.
     """
@@ -33,7 +34,7 @@ def read_pcd(path: str | Path) -> npt.NDArray[np.float32]:
     try:
         from pypcd4.pypcd4 import PointCloud
     except ImportError as err:
-        raise ImportError("reading .pcd scans needs: pip install 'pnpgap[pcd]'") from err
+        raise ImportError(needs("reading .pcd scans", "pypcd4", extras=["pcd"])) from err
     try:
         cloud = PointCloud.from_path(path)
         fields = tuple(cloud.fields)

@@ -8,6 +8,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ..errors import ScanFormatError
+from ..hints import needs
 from ._common import as_points, require_file
 
 __all__ = ["read_ply"]
@@ -25,7 +26,7 @@ def read_ply(path: str | Path) -> npt.NDArray[np.float32]:
         (N, 3) or (N, 4) float32: x, y, z[, intensity].
 
     Raises:
-        ImportError: ``plyfile`` is not installed (``pip install 'pnpgap[ply]'``).
+        ImportError: ``plyfile`` is not installed (``pip install -e '.[ply]'`` in the repository).
         ScanFormatError: missing file, bad header, no vertex x/y/z, truncated data.
         EmptyScanError: no vertices.
     """
@@ -33,7 +34,7 @@ def read_ply(path: str | Path) -> npt.NDArray[np.float32]:
     try:
         from plyfile import PlyData, PlyParseError
     except ImportError as err:
-        raise ImportError("reading .ply scans needs: pip install 'pnpgap[ply]'") from err
+        raise ImportError(needs("reading .ply scans", "plyfile", extras=["ply"])) from err
     try:
         ply = PlyData.read(str(path))
         vertex = ply["vertex"].data

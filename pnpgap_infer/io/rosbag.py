@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ..errors import ScanFormatError
+from ..hints import needs
 
 __all__ = [
     "BAG_SUFFIXES",
@@ -59,7 +60,7 @@ def _open_reader(path: Path) -> Any:
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
     except ImportError as err:
-        raise ImportError("reading rosbags needs: pip install 'pnpgap[rosbag]'") from err
+        raise ImportError(needs("reading rosbags", "rosbags", extras=["rosbag"])) from err
     if not path.exists():
         raise ScanFormatError(f"{path}: bag not found")
     # ROS2 storage files may lack message definitions; Humble's are the common default.

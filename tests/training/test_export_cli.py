@@ -87,7 +87,8 @@ def test_without_torch_names_the_extra(tmp_path: Path, monkeypatch: pytest.Monke
     monkeypatch.setitem(sys.modules, "torch", None)  # makes `import torch` raise ImportError
     result = runner.invoke(app, ["export", str(ckpt)])
     assert result.exit_code == 1
-    assert "pip install 'pnpgap[export]'" in " ".join(result.output.split())
+    assert "pip install -e '.[export]'" in " ".join(result.output.split())
+    assert "torch==2.13.0+cpu" in result.output
 
 
 def test_int8_export_reports_recall(checkpoint: Path, tmp_path: Path) -> None:

@@ -60,4 +60,5 @@ def test_missing_torch_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "torch", None)  # makes `import torch` fail
     result = runner.invoke(app, ["train", "--print-config"])
     assert result.exit_code == 1
-    assert "pip install" in result.output and "pnpgap[train]" in result.output
+    text = " ".join(result.output.split())
+    assert "pip install -e '.[train]'" in text and "pnpgap[train]" not in text

@@ -10,17 +10,20 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
+from pnpgap_infer.hints import needs
+
 __all__ = ["EXPORT_HINT", "TRAIN_HINT", "import_torch_side"]
 
-TRAIN_HINT = "needs torch: pip install torch==2.13.0 && pip install 'pnpgap[train]'"
-EXPORT_HINT = "needs torch and onnx: pip install torch==2.13.0 && pip install 'pnpgap[export]'"
+TRAIN_HINT = needs("", "torch", extras=["train"], torch=True)
+EXPORT_HINT = needs("", "torch and onnx", extras=["export"], torch=True)
 
 
 def import_torch_side(module: str, *, what: str, hint: str = TRAIN_HINT) -> ModuleType:
     """Import ``module`` (e.g. ``"pnpgap.export.quantize"``) or raise ImportError naming the extra.
 
     Args:
-        module: dotted module name inside ``training``, ``export`` or ``benchmarks``.
+        module: dotted module name inside ``pnpgap.training``, ``pnpgap.export`` or
+            ``benchmarks`` (the last from a checkout only).
         what: the command or file that needs it, first in the message.
         hint: the install instruction.
     """

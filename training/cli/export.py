@@ -16,37 +16,6 @@ from pnpgap_infer.cli.app import app
 
 logger = logging.getLogger(__name__)
 
-_PRECISIONS = ("fp32", "int8")
-
-
-def _check_precision(value: str) -> str:
-    if value not in _PRECISIONS:
-        raise typer.BadParameter(
-            f"{value!r} is not available; choose one of {', '.join(_PRECISIONS)} "
-            "(fp16 is not offered: onnxruntime has no fast fp16 CPU kernels on x86)"
-        )
-    return value
-
-
-def _check_output(value: Path | None) -> Path | None:
-    if value is not None and value.suffix != ".onnx":
-        raise typer.BadParameter(f"{value}: the model file must end in .onnx (sidecar: .json)")
-    return value
-
-
-def _paths(checkpoint: Path, output: Path | None, precision: str) -> tuple[Path, Path | None]:
-    """(fp32 path, int8 path or None). With int8, ``-o`` names the int8 file and the fp32
-    reference goes beside it: ``model.int8.onnx`` -> ``model.onnx``, ``x.onnx`` -> ``x.fp32.onnx``.
-    """
-    if precision == "fp32":
-        return (output or checkpoint.with_suffix(".onnx")), None
-    if output is None:
-        return checkpoint.with_suffix(".onnx"), checkpoint.with_suffix(".int8.onnx")
-    stem = output.name[: -len(".onnx")]
-    if stem.endswith(".int8"):
-        return output.with_name(stem[: -len(".int8")] + ".onnx"), output
-    return output.with_name(stem + ".fp32.onnx"), output
-
 
 @app.command("export")
 def export_command(
@@ -62,13 +31,11 @@ def export_command(
         None,
         "--output",
         "-o",
-        callback=_check_output,
         help="ONNX file to write (default: the checkpoint's name with .onnx / .int8.onnx).",
     ),
     precision: str = typer.Option(
         "fp32",
         "--precision",
-        callback=_check_precision,
         help="fp32, or int8 (also writes the fp32 reference; needs --held-out).",
     ),
     held_out: Path | None = typer.Option(
@@ -102,45 +69,33 @@ def export_command(
 
         pnpgap export best.pt -o model.int8.onnx --precision int8 --held-out data/SJ23
     """
+    from pnpgap.export.pipeline import check_export_request
     from rich.console import Console
     from rich.table import Table
 
-    if precision == "int8" and held_out is None:
-        raise typer.BadParameter(
-            "--precision int8 needs --held-out SEQUENCE", param_hint="--held-out"
-        )
-    if precision == "fp32" and (held_out is not None or calibration is not None):
-        raise typer.BadParameter(
-            "--held-out/--calibration only apply to --precision int8", param_hint="--held-out"
-        )
-    onnx_export = import_torch_side(
-        "pnpgap.export.onnx_export", what="pnpgap export", hint=EXPORT_HINT
+    try:
+        check_export_request(precision, output, held_out, calibration)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from err
+    import_torch_side("pnpgap.export.onnx_export", what="pnpgap export", hint=EXPORT_HINT)
+    from pnpgap.export.pipeline import export_model
+
+    result = export_model(
+        checkpoint, output, precision=precision, held_out=held_out, calibration=calibration
     )
-
-    from pnpgap_infer.meta import read_model_meta
-
-    fp32_path, int8_path = _paths(checkpoint, output, precision)
-    out_path = onnx_export.export_checkpoint(checkpoint, fp32_path)
+    meta, out_path = result.meta, result.model_path
     rows: list[tuple[str, str]] = []
-    if int8_path is not None and held_out is not None:
-        quantize = import_torch_side(
-            "pnpgap.export.quantize", what="pnpgap export", hint=EXPORT_HINT
-        )
-        report = quantize.quantize_int8(out_path, held_out, int8_path, calibration=calibration)
+    if result.quantize is not None:
+        q = result.quantize
         rows += [
-            ("fp32 reference", str(out_path)),
+            ("fp32 reference", str(result.fp32_path)),
             (
-                f"Recall@1 on {report.sequence}",
-                f"fp32 {report.recall_at_1_fp32:.2%}, int8 {report.recall_at_1_int8:.2%} "
-                f"({report.num_queries} queries, drop {report.drop_pp:.2f} points)",
+                f"Recall@1 on {q.sequence}",
+                f"fp32 {q.recall_at_1_fp32:.2%}, int8 {q.recall_at_1_int8:.2%} "
+                f"({q.num_queries} queries, drop {q.drop_pp:.2f} points)",
             ),
         ]
-        out_path = report.path
-    meta = read_model_meta(out_path)
-    table = Table(title=f"exported {out_path}", show_header=False)
-    table.add_column("field", style="bold")
-    table.add_column("value")
-    parity = read_model_meta(fp32_path).parity_max_abs_error
+    parity = result.fp32_parity
     rows = [
         ("model", f"{meta.model_kind} ({meta.extra.get('layout', '?')} layout, {meta.precision})"),
         ("descriptor", f"{meta.descriptor_dim}-d, {meta.num_points} points per scan"),
@@ -151,8 +106,11 @@ def export_command(
         ("checkpoint size", f"{checkpoint.stat().st_size / 1024:.1f} KiB"),
         ("onnx sha256", meta.onnx_sha256),
         ("checkpoint sha256", meta.checkpoint_sha256 or "n/a"),
-        ("sidecar", str(out_path.with_suffix(".json"))),
+        ("sidecar", str(result.sidecar_path)),
     ]
+    table = Table(title=f"exported {out_path}", show_header=False)
+    table.add_column("field", style="bold")
+    table.add_column("value")
     for field, value in rows:
         table.add_row(field, value)
     Console().print(table)

@@ -1,7 +1,7 @@
 """PNG figures of retrieval results: Recall@k curves, per-segment bars, top-1 matches on the map.
 
-matplotlib is optional (``pip install 'pnpgap[plot]'``); it is imported inside each function
-with the non-interactive Agg backend, so plotting works on headless robots and CI.
+matplotlib is optional (``pip install -e '.[plot]'`` in the repository); it is imported inside
+each function with the non-interactive Agg backend, so plotting works on headless robots and CI.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import numpy.typing as npt
 from pnpgap.training.evaluation.protocol import RetrievalResult
 
 from pnpgap_infer.atomic import atomic_path
+from pnpgap_infer.hints import needs
 
 __all__ = ["plot_recall_curves", "plot_segment_recall", "plot_trajectory_matches"]
 
@@ -32,7 +33,7 @@ def _pyplot() -> Any:
         matplotlib.use("Agg", force=True)
         import matplotlib.pyplot as plt
     except ImportError as err:
-        raise ImportError("plotting needs matplotlib: pip install 'pnpgap[plot]'") from err
+        raise ImportError(needs("plotting", "matplotlib", extras=["plot"])) from err
     return plt
 
 

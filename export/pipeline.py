@@ -1,0 +1,147 @@
+"""The whole export chain behind ``pnpgap export``: checkpoint -> fp32 ONNX -> optional int8.
+
+File naming lives here so scripts and the command agree: fp32 goes to ``-o`` or beside the
+checkpoint; with int8, ``-o`` names the int8 file and the fp32 reference goes beside it. torch
+is imported only when :func:`export_model` runs, so the request checks work without it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from pnpgap_infer.meta import ModelMeta, meta_path_for, read_model_meta
+
+if TYPE_CHECKING:
+    from .quantize import QuantizeReport
+
+__all__ = [
+    "EXPORT_PRECISIONS",
+    "ExportResult",
+    "check_export_request",
+    "export_model",
+    "export_paths",
+]
+
+#: What ``pnpgap export --precision`` offers. fp16 is not: onnxruntime has no fast fp16 CPU
+#: kernels on x86, so it would be slower than fp32 on the robots this targets.
+EXPORT_PRECISIONS = ("fp32", "int8")
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What an export wrote.
+
+    Attributes:
+        model_path: the file to deploy (the int8 one when int8 was asked for).
+        fp32_path: the fp32 model (the same file as ``model_path`` for an fp32 export).
+        meta: the sidecar of ``model_path``.
+        fp32_parity: max |torch - onnxruntime| of the fp32 export.
+        checkpoint: the source checkpoint.
+        quantize: the int8 recall check, or None for fp32.
+    """
+
+    model_path: Path
+    fp32_path: Path
+    meta: ModelMeta
+    fp32_parity: float | None
+    checkpoint: Path
+    quantize: QuantizeReport | None = None
+
+    @property
+    def sidecar_path(self) -> Path:
+        """The ``.json`` beside ``model_path``."""
+        return meta_path_for(self.model_path)
+
+
+def check_export_request(
+    precision: str, output: Path | None, held_out: Path | None, calibration: Path | None
+) -> None:
+    """Refuse impossible combinations before any work (ValueError with the option named).
+
+    Raises:
+        ValueError: unknown precision, an output not ending in ``.onnx``, int8 without a
+            held-out sequence, or held-out/calibration given for fp32.
+    """
+    if precision not in EXPORT_PRECISIONS:
+        raise ValueError(
+            f"--precision {precision!r} is not available; choose one of "
+            f"{', '.join(EXPORT_PRECISIONS)} (fp16 is not offered: onnxruntime has no fast fp16 "
+            "CPU kernels on x86)"
+        )
+    if output is not None and output.suffix != ".onnx":
+        raise ValueError(f"--output {output}: the model file must end in .onnx (sidecar: .json)")
+    if precision == "int8" and held_out is None:
+        raise ValueError("--precision int8 needs --held-out SEQUENCE")
+    if precision == "fp32" and (held_out is not None or calibration is not None):
+        raise ValueError("--held-out/--calibration only apply to --precision int8")
+
+
+def export_paths(checkpoint: Path, output: Path | None, precision: str) -> tuple[Path, Path | None]:
+    """(fp32 path, int8 path or None) for a request.
+
+    fp32: ``output`` or ``<checkpoint stem>.onnx``. int8: ``output`` or
+    ``<checkpoint stem>.int8.onnx``, with the fp32 reference beside it
+    (``model.int8.onnx`` -> ``model.onnx``, ``x.onnx`` -> ``x.fp32.onnx``).
+    """
+    if precision == "fp32":
+        return (output or checkpoint.with_suffix(".onnx")), None
+    if output is None:
+        return checkpoint.with_suffix(".onnx"), checkpoint.with_suffix(".int8.onnx")
+    stem = output.name[: -len(".onnx")]
+    if stem.endswith(".int8"):
+        return output.with_name(stem[: -len(".int8")] + ".onnx"), output
+    return output.with_name(stem + ".fp32.onnx"), output
+
+
+def export_model(
+    checkpoint: str | Path,
+    output: str | Path | None = None,
+    *,
+    precision: str = "fp32",
+    held_out: str | Path | None = None,
+    calibration: str | Path | None = None,
+    show_progress: bool = False,
+) -> ExportResult:
+    """Export a checkpoint's descriptor network; with int8, also quantise and check recall.
+
+    Args:
+        checkpoint: a ``pnpgap train`` checkpoint or one in the authors' layout.
+        output: the ``.onnx`` to write (see :func:`export_paths` for the defaults).
+        precision: ``"fp32"`` or ``"int8"``.
+        held_out: int8 only: a sequence not used in training; Recall@1 must hold on it.
+        calibration: int8 only: sequence whose scans set activation ranges (default held_out).
+        show_progress: progress bars during the int8 recall check.
+
+    Raises:
+        ValueError: see :func:`check_export_request`.
+        ModelFileError: unreadable checkpoint. ModelContractError: failed parity or int8 check
+            (nothing is left at the failing path).
+    """
+    from .onnx_export import export_checkpoint
+
+    checkpoint = Path(checkpoint)
+    out = Path(output) if output is not None else None
+    held = Path(held_out) if held_out is not None else None
+    calib = Path(calibration) if calibration is not None else None
+    check_export_request(precision, out, held, calib)
+    fp32_path, int8_path = export_paths(checkpoint, out, precision)
+    written = export_checkpoint(checkpoint, fp32_path)
+    fp32_parity = read_model_meta(written).parity_max_abs_error
+    report = None
+    if int8_path is not None and held is not None:
+        from .quantize import quantize_int8
+
+        report = quantize_int8(
+            written, held, int8_path, calibration=calib, show_progress=show_progress
+        )
+        written = report.path
+    return ExportResult(
+        model_path=written,
+        fp32_path=fp32_path,
+        meta=read_model_meta(written),
+        fp32_parity=fp32_parity,
+        checkpoint=checkpoint,
+        quantize=report,
+    )
