@@ -11,6 +11,7 @@ exhaustive (numpy), by Euclidean distance between descriptors (== inner product 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,7 +23,9 @@ __all__ = [
     "RetrievalResult",
     "authors_one_percent_k",
     "evaluate_place_recognition",
+    "evaluate_ranked_lists",
     "one_percent_k",
+    "ranking_depth",
 ]
 
 logger = logging.getLogger(__name__)
@@ -62,7 +65,8 @@ class RetrievalResult:
         num_counted: queries in the denominator (nearest database scan within the radius).
         num_skipped: queries dropped (empty database, or the authors' segment skip rule).
         query_indices: (C,) scan indices of the counted queries.
-        top1_indices: (C,) the top-1 retrieved scan of each counted query.
+        top1_indices: (C,) the top-1 retrieved scan of each counted query (-1: the method
+            returned no place, see :func:`evaluate_ranked_lists`).
         top1_is_true: (C,) whether that top-1 is a true positive.
         num_scans: scans in the sequence.
         radius_m, window_frames, top_k, use_segments: the protocol settings used.
@@ -179,6 +183,30 @@ def _top_k_by_score(scores: npt.NDArray[np.float64], k: int) -> npt.NDArray[np.i
     return np.take_along_axis(part, order, axis=1).astype(np.int64)
 
 
+def ranking_depth(num_scans: int, top_k: int) -> int:
+    """How many ranked places per query the protocol reads: enough for Recall@top_k, the true
+    Recall@1% and the authors' Recall@max(25, 1%)."""
+    k = max(top_k, one_percent_k(num_scans), authors_one_percent_k(num_scans))
+    return max(1, min(num_scans, k))
+
+
+Retrieve = Callable[[npt.NDArray[np.int64], npt.NDArray[np.bool_], int], npt.NDArray[np.int64]]
+
+
+def _descriptor_retrieve(descriptors: npt.NDArray[np.float64]) -> Retrieve:
+    """Exhaustive Euclidean ranking (== inner product for unit descriptors)."""
+    squared_norms = np.einsum("ij,ij->i", descriptors, descriptors)
+
+    def retrieve(
+        rows: npt.NDArray[np.int64], in_database: npt.NDArray[np.bool_], k: int
+    ) -> npt.NDArray[np.int64]:
+        scores = squared_norms[None, :] - 2.0 * (descriptors[rows] @ descriptors.T)
+        scores = np.where(in_database, scores, np.inf)
+        return _top_k_by_score(scores, k)
+
+    return retrieve
+
+
 def evaluate_place_recognition(
     descriptors: npt.ArrayLike,
     positions: npt.ArrayLike,
@@ -216,6 +244,102 @@ def evaluate_place_recognition(
         raise ValueError(
             f"descriptors (N, D) and positions (N, 3) must agree, got {desc.shape} and {pos.shape}"
         )
+    if not np.isfinite(desc).all():
+        raise ValueError("descriptors and positions must be finite (NaN/inf found)")
+    return _evaluate(
+        _descriptor_retrieve(desc),
+        pos,
+        segments,
+        queries,
+        window_frames=window_frames,
+        radius_m=radius_m,
+        top_k=top_k,
+        use_segments=use_segments,
+    )
+
+
+def evaluate_ranked_lists(
+    query_indices: npt.ArrayLike,
+    ranked: npt.ArrayLike,
+    positions: npt.ArrayLike,
+    segments: npt.ArrayLike | None,
+    queries: EvalGroundTruth | npt.ArrayLike,
+    *,
+    window_frames: int = 600,
+    radius_m: float = 10.0,
+    top_k: int = 25,
+    use_segments: bool = True,
+) -> RetrievalResult:
+    """The same protocol for a method that ranks places itself (Scan Context, MapClosures...).
+
+    Args:
+        query_indices: (M,) the scans the method answered (a superset of the counted queries).
+        ranked: (M, L) each answered scan's places, best first, padded with -1 (a method may
+            return fewer places than asked, e.g. none); every place must lie in the query's
+            database [0, q - W). A -1 counts as a miss; L >= :func:`ranking_depth` for the
+            full figures (shorter lists simply miss beyond L).
+        positions, segments, queries, window_frames, radius_m, top_k, use_segments: as in
+            :func:`evaluate_place_recognition`.
+
+    Raises:
+        ValueError: shapes disagree, a counted query was not answered, or a ranked place is
+            outside its query's database.
+    """
+    answered = np.asarray(query_indices, dtype=np.int64)
+    lists = np.asarray(ranked, dtype=np.int64)
+    pos = np.asarray(positions, dtype=np.float64)
+    if answered.ndim != 1 or lists.ndim != 2 or len(lists) != len(answered):
+        raise ValueError(
+            f"query_indices (M,) and ranked (M, L) must agree, got {answered.shape} and "
+            f"{lists.shape}"
+        )
+    if pos.ndim != 2 or pos.shape[1] not in (2, 3):
+        raise ValueError(f"positions must be (N, 3), got {pos.shape}")
+    lookup = np.full(len(pos), -1, dtype=np.int64)
+    lookup[answered] = np.arange(len(answered))
+    bad = (lists >= 0) & (lists >= (answered - window_frames)[:, None])
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise ValueError(
+            f"query {answered[row]}: ranked place {lists[row, col]} is not in its database "
+            f"[0, {answered[row] - window_frames})"
+        )
+
+    def retrieve(
+        rows: npt.NDArray[np.int64], in_database: npt.NDArray[np.bool_], k: int
+    ) -> npt.NDArray[np.int64]:
+        at = lookup[rows]
+        if (at < 0).any():
+            raise ValueError(f"query {rows[at < 0][0]} counts but the method did not answer it")
+        out = np.full((len(rows), k), -1, dtype=np.int64)
+        width = min(k, lists.shape[1])
+        out[:, :width] = lists[at, :width]
+        return out
+
+    return _evaluate(
+        retrieve,
+        pos,
+        segments,
+        queries,
+        window_frames=window_frames,
+        radius_m=radius_m,
+        top_k=top_k,
+        use_segments=use_segments,
+    )
+
+
+def _evaluate(
+    retrieve: Retrieve,
+    pos: npt.NDArray[np.float64],
+    segments: npt.ArrayLike | None,
+    queries: EvalGroundTruth | npt.ArrayLike,
+    *,
+    window_frames: int,
+    radius_m: float,
+    top_k: int,
+    use_segments: bool,
+) -> RetrievalResult:
+    """The protocol's counting rules around one ranking function (-1 in a list = no place)."""
     count = len(pos)
     if segments is None:
         seg = np.zeros(count, dtype=np.int64)
@@ -229,20 +353,19 @@ def evaluate_place_recognition(
         raise ValueError(f"radius_m must be finite and > 0, got {radius_m}")
     if top_k < 1:
         raise ValueError(f"top_k must be >= 1, got {top_k}")
-    if not (np.isfinite(desc).all() and np.isfinite(pos).all()):
+    if not np.isfinite(pos).all():
         raise ValueError("descriptors and positions must be finite (NaN/inf found)")
     match_seg = seg if use_segments else np.zeros(count, dtype=np.int64)
     query_idx = _query_indices(queries, count)
     planar = pos[:, :2]
     k_1pct = one_percent_k(count)
     k_authors = authors_one_percent_k(count)
-    k_rank = max(1, min(count, max(top_k, k_1pct, k_authors)))
+    k_rank = ranking_depth(count, top_k)
     # Rank of each counted query's first true positive in its retrieval list (k_rank = miss).
     first_hit: list[npt.NDArray[np.int64]] = []
     counted_queries: list[npt.NDArray[np.int64]] = []
     top1: list[npt.NDArray[np.int64]] = []
     skipped = 0
-    squared_norms = np.einsum("ij,ij->i", desc, desc)
     columns = np.arange(count)
     for start in range(0, len(query_idx), _CHUNK_QUERIES):
         chunk = query_idx[start : start + _CHUNK_QUERIES]
@@ -263,11 +386,11 @@ def evaluate_place_recognition(
         if not counted.any():
             continue
         rows = chunk[counted]
-        scores = squared_norms[None, :] - 2.0 * (desc[rows] @ desc.T)
-        scores = np.where(in_database[counted], scores, np.inf)
-        retrieved = _top_k_by_score(scores, k_rank)
-        row_geo = np.take_along_axis(geo[counted], retrieved, axis=1)
-        is_true = (row_geo <= radius_m) & (match_seg[retrieved] == match_seg[rows][:, None])
+        retrieved = retrieve(rows, in_database[counted], k_rank)
+        found = retrieved >= 0
+        safe = np.where(found, retrieved, 0)
+        row_geo = np.where(found, np.take_along_axis(geo[counted], safe, axis=1), np.inf)
+        is_true = (row_geo <= radius_m) & (match_seg[safe] == match_seg[rows][:, None])
         hit_any = is_true.any(axis=1)
         first_hit.append(np.where(hit_any, is_true.argmax(axis=1), k_rank).astype(np.int64))
         counted_queries.append(rows)
