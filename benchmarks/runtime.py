@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from pnpgap.training.names import MODEL_KINDS
 
 from .report import Table, Timing, machine_info, time_call
 
@@ -29,7 +30,7 @@ __all__ = ["MODELS", "PAPER", "RuntimeConfig", "run_runtime"]
 
 logger = logging.getLogger(__name__)
 
-MODELS = ("pgap", "pointnetvlad", "overlap_transformer", "logg3d")
+MODELS = MODEL_KINDS
 LABELS = {
     "pgap": "PNPGAP",
     "pointnetvlad": "PointNetVLAD",

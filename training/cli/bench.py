@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from pnpgap.training.names import MODEL_KINDS
 
 from pnpgap_infer.cli.app import app
 
@@ -23,7 +24,7 @@ bench_app = typer.Typer(
 )
 app.add_typer(bench_app, name="bench")
 
-_MODEL_NAMES = ("pgap", "pointnetvlad", "overlap_transformer", "logg3d")  # = benchmarks MODELS
+_MODEL_NAMES = MODEL_KINDS
 
 
 def _split_models(text: str) -> tuple[str, ...]:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..names import AGGREGATORS
+
 __all__ = ["AGGREGATORS", "GAP", "GAPPFI", "MAC", "PFI", "GeM", "build_aggregator"]
 
 
@@ -89,9 +91,6 @@ class GeM(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:  # (B, N, c) -> (B, c)
         clamped = features.clamp(min=self.eps)
         return clamped.pow(self.p).mean(dim=1).pow(1.0 / self.p)
-
-
-AGGREGATORS = ("gap+pfi", "gap", "pfi", "gem", "mac")
 
 
 def build_aggregator(name: str, local_dim: int, gram_divisor: float | None = None) -> nn.Module:
