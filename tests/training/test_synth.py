@@ -190,8 +190,8 @@ def test_full_resolution_scan_is_fast() -> None:
 def test_bad_config_is_rejected() -> None:
     with pytest.raises(ValueError, match=r"rows"):
         SynthConfig(rows=0)
-    with pytest.raises(ValueError, match=r"unknown preset 'vineyard'.*orchard"):
-        SynthConfig(preset="vineyard")
+    with pytest.raises(ValueError, match=r"unknown preset 'banana'.*orchard"):
+        SynthConfig(preset="banana")
     with pytest.raises(ValueError, match=r"scans_per_meter"):
         SynthConfig(scans_per_meter=0)
 

@@ -8,7 +8,8 @@ which is exactly what makes horticultural place recognition ambiguous.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from itertools import pairwise
 
 import numpy as np
@@ -18,8 +19,10 @@ from pnpgap.training.synth.presets import FieldPreset
 __all__ = ["MATERIALS", "World", "build_world"]
 
 #: Material ids used by the primitives; the LiDAR model maps them to intensities.
-MATERIALS = ("ground", "trunk", "foliage", "plastic", "metal", "wood")
-GROUND, TRUNK, FOLIAGE, PLASTIC, METAL, WOOD = range(len(MATERIALS))
+MATERIALS = ("ground", "trunk", "foliage", "plastic", "metal", "wood", "cloth")
+GROUND, TRUNK, FOLIAGE, PLASTIC, METAL, WOOD, CLOTH = range(len(MATERIALS))
+#: Leaf-off canopies: the wood left stops beams at this fraction of the leaf-on extinction.
+LEAF_OFF_EXTINCTION = 0.15
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -45,6 +48,12 @@ class World:
         shells: (S, 6) thin elliptic half-cylinders along x ``x0, x1, yc, zc, a (y), b (z)``.
         shell_hit_probability: (S,) probability that a beam crossing the film returns.
         ground_waves: (W, 4) ``amplitude, kx, ky, phase`` of the ground undulation.
+        wires: (V, 6) thin cylinders along x ``x0, x1, y, z0 (at x0), z1 (at x1), radius``.
+        wire_material: (V,) material ids.
+        wire_hit_probability: chance that a beam crossing a wire returns from it.
+        slope: (2,) ``dz/dx, dz/dy`` of the terrain plane under the undulation.
+        shell_slope: (S,) ``dz/dx`` of each tunnel shell's axis (empty: level shells).
+        roughness_m: height scale of grass tufts and clods on the ground.
     """
 
     preset: FieldPreset
@@ -62,18 +71,32 @@ class World:
     shells: FloatArray
     shell_hit_probability: FloatArray
     ground_waves: FloatArray
+    wires: FloatArray = field(default_factory=lambda: np.zeros((0, 6)))
+    wire_material: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    wire_hit_probability: float = 0.6
+    slope: FloatArray = field(default_factory=lambda: np.zeros(2))
+    shell_slope: FloatArray = field(default_factory=lambda: np.zeros(0))
+    roughness_m: float = 0.0
 
     @property
     def num_rows(self) -> int:
         """Number of driven corridors (one segment each)."""
         return len(self.corridor_y)
 
-    def ground_height(self, x: npt.ArrayLike, y: npt.ArrayLike) -> FloatArray:
-        """Ground z at (x, y): a sum of long, low sine waves (gradient < 0.6 %)."""
+    def undulation(self, x: npt.ArrayLike, y: npt.ArrayLike) -> FloatArray:
+        """The waves part of the ground: long, low sine waves (gradient < 1.5 %)."""
         xs, ys = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
         z = np.zeros(np.broadcast(xs, ys).shape)
         for amplitude, kx, ky, phase in self.ground_waves:
             z = z + amplitude * np.sin(kx * xs + ky * ys + phase)
+        return z
+
+    def ground_height(self, x: npt.ArrayLike, y: npt.ArrayLike) -> FloatArray:
+        """Ground z at (x, y): the sloped plane plus the undulation."""
+        z = self.undulation(x, y)
+        slope_x, slope_y = (float(v) for v in self.slope)
+        if slope_x or slope_y:
+            z = z + slope_x * np.asarray(x, dtype=np.float64) + slope_y * np.asarray(y)
         return z
 
 
@@ -90,6 +113,22 @@ class _Parts:
         self.box_material: list[int] = []
         self.shells: list[tuple[float, ...]] = []
         self.shell_hit_probability: list[float] = []
+        self.shell_slope: list[float] = []
+        self.wires: list[tuple[float, ...]] = []
+        self.wire_material: list[int] = []
+
+    def cylinder(self, row: tuple[float, ...], material: int) -> None:
+        self.cylinders.append(row)
+        self.cylinder_material.append(material)
+
+    def box(self, row: tuple[float, ...], material: int) -> None:
+        self.boxes.append(row)
+        self.box_material.append(material)
+
+    def ellipsoid(self, row: tuple[float, ...], extinction: float, material: int) -> None:
+        self.ellipsoids.append(row)
+        self.ellipsoid_extinction.append(extinction)
+        self.ellipsoid_material.append(material)
 
 
 def _ground_waves(preset: FieldPreset, rng: np.random.Generator) -> FloatArray:
@@ -128,6 +167,7 @@ def _add_orchard_line(
 ) -> None:
     xs = _plant_positions(preset, world_ground.row_length_m, rng)
     vigour = 1 + rng.uniform(-preset.canopy_jitter, preset.canopy_jitter) / 2
+    leaf = LEAF_OFF_EXTINCTION if preset.leaf_off else 1.0
     for x in xs:
         jitter = 1 + rng.uniform(-preset.canopy_jitter, preset.canopy_jitter, 3)
         a, b, c = (
@@ -139,10 +179,9 @@ def _add_orchard_line(
         ground = float(world_ground.ground_height(cx, cy))
         cz = ground + preset.canopy_centre_m * (1 + rng.uniform(-0.1, 0.1))
         parts.ellipsoids.append((cx, cy, cz, a, b, c))
-        parts.ellipsoid_extinction.append(
-            preset.foliage_extinction_per_m * (1 + rng.uniform(-0.3, 0.3))
-        )
-        parts.ellipsoid_material.append(FOLIAGE)
+        extinction = preset.foliage_extinction_per_m * (1 + rng.uniform(-0.3, 0.3))
+        parts.ellipsoid_extinction.append(extinction * leaf if preset.leaf_off else extinction)
+        parts.ellipsoid_material.append(TRUNK if preset.leaf_off else FOLIAGE)
         radius = preset.trunk_radius_m * (1 + rng.uniform(-0.25, 0.25))
         parts.cylinders.append((cx, cy, radius, ground - 0.1, cz - 0.3 * c))
         parts.cylinder_material.append(TRUNK)
@@ -153,28 +192,225 @@ def _add_tunnel_line(
 ) -> None:
     length = world_ground.row_length_m
     ground = float(world_ground.ground_height(length / 2, y))
-    top = ground + preset.trunk_height_m
+    sloped = bool(np.any(world_ground.slope != 0))
+
+    def local(x: float) -> float:  # level fields keep one height per line
+        return float(world_ground.ground_height(x, y)) if sloped else ground
+
+    height = preset.trunk_height_m
     # Table top (gutter) the plants sit on, legs under it, plants as small porous blobs above.
     # Split into 4 m pieces: short boxes keep the LiDAR's angular culling effective.
     for x0 in np.arange(0.2, length - 0.2, 4.0):
-        parts.boxes.append((x0, min(x0 + 4.0, length - 0.2), y - 0.2, y + 0.2, top - 0.05, top))
+        x1 = min(x0 + 4.0, length - 0.2)
+        top = local((x0 + x1) / 2) + height
+        parts.boxes.append((x0, x1, y - 0.2, y + 0.2, top - 0.05, top))
         parts.box_material.append(METAL)
     for x in np.arange(0.4, length - 0.2, 2.4):
         for side in (-0.18, 0.18):
-            parts.cylinders.append((x, y + side, preset.trunk_radius_m, ground - 0.1, top))
+            z = local(x)
+            parts.cylinders.append((x, y + side, preset.trunk_radius_m, z - 0.1, z + height))
             parts.cylinder_material.append(METAL)
     for x in _plant_positions(preset, length, rng):
         jitter = 1 + rng.uniform(-preset.canopy_jitter, preset.canopy_jitter, 3)
         a = preset.canopy_along_m * jitter[0]
         b = preset.canopy_across_m * jitter[1]
         c = preset.canopy_half_height_m * jitter[2]
+        top = local(x) + height
         parts.ellipsoids.append((x, y + rng.normal(0, 0.03), top + c * 0.6, a, b, c))
         parts.ellipsoid_extinction.append(preset.foliage_extinction_per_m)
         parts.ellipsoid_material.append(FOLIAGE)
-    # Hoop legs of the multi-span tunnel stand on the line between two spans.
+    if preset.covered:
+        _add_hoops(parts, length, preset, y + 0.45, local)
+
+
+def _add_hoops(
+    parts: _Parts, length: float, preset: FieldPreset, y: float, local: Callable[[float], float]
+) -> None:
+    """Hoop legs of a multi-span tunnel, on the line between two spans."""
     for x in np.arange(0.0, length + 0.1, preset.hoop_spacing_m):
-        parts.cylinders.append((x, y + 0.45, 0.035, ground - 0.1, ground + preset.tunnel_height_m))
-        parts.cylinder_material.append(METAL)
+        z = local(x)
+        parts.cylinder((x, y, 0.035, z - 0.1, z + preset.tunnel_height_m), METAL)
+
+
+def _add_bed_line(
+    parts: _Parts, world_ground: World, preset: FieldPreset, y: float, rng: np.random.Generator
+) -> None:
+    """A raised ground bed under plastic mulch; its two plant rows merge into one bumpy band
+    (one porous blob per ``plant_spacing_m`` spanning both rows keeps the ray count down)."""
+    length = world_ground.row_length_m
+
+    def local(x: float) -> float:
+        return float(world_ground.ground_height(x, y))
+
+    height = preset.trunk_height_m
+    for x0 in np.arange(0.2, length - 0.2, 2.0):  # low and wide: short pieces cull well
+        x1 = min(x0 + 2.0, length - 0.2)
+        z = local((x0 + x1) / 2)
+        parts.box((x0, x1, y - 0.45, y + 0.45, z - 0.1, z + height), PLASTIC)
+    for x in _plant_positions(preset, length, rng):
+        jitter = 1 + rng.uniform(-preset.canopy_jitter, preset.canopy_jitter, 3)
+        a = preset.canopy_along_m * jitter[0]
+        b = preset.canopy_across_m * jitter[1]
+        c = preset.canopy_half_height_m * jitter[2]
+        z = local(x) + height
+        row = (x, y + rng.normal(0, 0.03), z + c * 0.6, a, b, c)
+        parts.ellipsoid(row, preset.foliage_extinction_per_m, FOLIAGE)
+
+
+def _add_trellis(
+    parts: _Parts, world_ground: World, preset: FieldPreset, y: float, rng: np.random.Generator
+) -> None:
+    """Posts along a plant line and the wires strung between them (sloped with the ground)."""
+    length = world_ground.row_length_m
+    count = max(2, round(length / preset.post_spacing_m) + 1)
+    xs = np.linspace(0.0, length, count)
+    xs[1:-1] += rng.normal(0, 0.1, count - 2)
+    for x in xs:
+        z = float(world_ground.ground_height(x, y))
+        radius = preset.post_radius_m * (1 + rng.uniform(-0.15, 0.15))
+        top = z + preset.post_height_m * (1 + rng.uniform(-0.04, 0.04))
+        parts.cylinder((x, y, radius, z - 0.1, top), WOOD)
+    # Wires in pieces of ~1 m: short pieces keep the LiDAR's angular culling tight.
+    pieces = np.unique(np.concatenate([xs, np.arange(0.0, length, 1.0)]))
+    for x0, x1 in pairwise(pieces):
+        z0 = float(world_ground.ground_height(x0, y))
+        z1 = float(world_ground.ground_height(x1, y))
+        for height in preset.wire_heights_m:
+            parts.wires.append((x0, x1, y, z0 + height, z1 + height, preset.wire_radius_m))
+            parts.wire_material.append(METAL)
+
+
+def _add_person(parts: _Parts, x: float, y: float, z: float) -> None:
+    parts.cylinder((x, y, 0.2, z - 0.1, z + 1.45), CLOTH)
+    parts.cylinder((x, y, 0.11, z + 1.45, z + 1.75), CLOTH)
+
+
+def _add_bin_stack(parts: _Parts, x: float, y: float, z: float, levels: int) -> None:
+    """Wooden fruit bins (1.2 x 1.0 x 0.75 m), stacked."""
+    for level in range(levels):
+        bottom = z + 0.75 * level
+        parts.box(
+            (
+                x - 0.6,
+                x + 0.6,
+                y - 0.5,
+                y + 0.5,
+                bottom - (0.1 if level == 0 else 0),
+                bottom + 0.75,
+            ),
+            WOOD,
+        )
+
+
+def _add_vehicle(parts: _Parts, x: float, y: float, z: float, scale: float, along_y: bool) -> None:
+    """A tractor-like vehicle from boxes: body, cabin and four wheels (``scale`` 0.6 = a quad)."""
+
+    def put(dx0: float, dx1: float, dy0: float, dy1: float, z0: float, z1: float) -> None:
+        if along_y:
+            dx0, dx1, dy0, dy1 = dy0, dy1, dx0, dx1
+        parts.box(
+            (
+                x + scale * dx0,
+                x + scale * dx1,
+                y + scale * dy0,
+                y + scale * dy1,
+                z + scale * z0,
+                z + scale * z1,
+            ),
+            METAL,
+        )
+
+    put(-1.5, 1.5, -0.6, 0.6, 0.5, 1.5)
+    put(-1.3, 0.0, -0.65, 0.65, 1.5, 2.7)
+    for wx in (-0.9, 0.9):
+        for wy in (-0.85, 0.65):
+            put(wx - 0.55, wx + 0.55, wy, wy + 0.2, -0.1, 1.1)
+
+
+def _add_clutter(
+    parts: _Parts,
+    world_ground: World,
+    preset: FieldPreset,
+    lines: FloatArray,
+    rng: np.random.Generator,
+) -> None:
+    """Bins, people and vehicles in the headlands and beside the plant lines of wide corridors."""
+    length, depth = world_ground.row_length_m, world_ground.headland_m
+    y_low, y_high = float(lines[0]), float(lines[-1])
+    edges = world_ground.corridor_edges
+    wide = float(np.min(np.diff(edges))) >= 3.2 if len(edges) > 1 else False
+
+    def headland_spot(margin: float) -> tuple[float, float]:
+        x = (
+            rng.uniform(-depth + margin, -margin)
+            if rng.random() < 0.5
+            else rng.uniform(length + margin, length + depth - margin)
+        )
+        return float(x), float(rng.uniform(y_low, y_high))
+
+    def row_spot() -> tuple[float, float]:
+        edge = float(edges[int(rng.integers(len(edges)))])
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        return float(rng.uniform(2.0, length - 2.0)), edge + side * rng.uniform(0.8, 1.0)
+
+    for _ in range(preset.bins):
+        x, y = row_spot() if wide and rng.random() < 0.4 else headland_spot(1.0)
+        _add_bin_stack(
+            parts, x, y, float(world_ground.ground_height(x, y)), int(rng.integers(1, 4))
+        )
+    for _ in range(preset.people):
+        x, y = row_spot() if rng.random() < 0.6 else headland_spot(0.5)
+        if not wide and 0 < x < length:  # in a narrow corridor, stand in the plant line gap
+            y = float(edges[int(np.argmin(np.abs(edges - y)))]) + 0.5 * np.sign(rng.random() - 0.5)
+        _add_person(parts, x, y, float(world_ground.ground_height(x, y)))
+    for _ in range(preset.vehicles):
+        x, y = headland_spot(3.0)
+        _add_vehicle(
+            parts,
+            x,
+            y,
+            float(world_ground.ground_height(x, y)),
+            float(rng.uniform(0.6, 1.0)),
+            bool(rng.random() < 0.7),
+        )
+
+
+def _add_side_edges(
+    parts: _Parts,
+    world_ground: World,
+    kind: str,
+    y_range: tuple[float, float],
+    rng: np.random.Generator,
+) -> None:
+    """A tree line or a row of buildings beyond the outer plant lines, on both long sides."""
+    if kind == "none":
+        return
+    x_start = -world_ground.headland_m - 6.0
+    x_end = world_ground.row_length_m + world_ground.headland_m + 6.0
+    for side in (-1, 1):
+        base_y = (y_range[0] if side < 0 else y_range[1]) + side * rng.uniform(5.0, 9.0)
+        x = x_start + rng.uniform(0.0, 3.0)
+        while x < x_end:
+            if kind == "tree-line":
+                a, c = rng.uniform(1.2, 2.2), rng.uniform(2.0, 4.0)
+                y = base_y + side * rng.uniform(0.0, 1.5)
+                z = float(world_ground.ground_height(x, y))
+                parts.ellipsoid((x, y, z + 1.2 + c, a, a * rng.uniform(0.8, 1.2), c), 1.0, FOLIAGE)
+                parts.cylinder((x, y, 0.2, z - 0.1, z + 1.5), TRUNK)
+                x += rng.uniform(2.5, 4.5)
+            else:
+                size_x, size_y, size_z = (
+                    rng.uniform(6.0, 18.0),
+                    rng.uniform(5.0, 10.0),
+                    rng.uniform(2.5, 7.0),
+                )
+                y0 = base_y if side > 0 else base_y - size_y
+                z = float(world_ground.ground_height(x + size_x / 2, y0 + size_y / 2))
+                parts.box(
+                    (x, min(x + size_x, x_end), y0, y0 + size_y, z - 0.1, z + size_z),
+                    WOOD if rng.random() < 0.4 else METAL,
+                )
+                x += size_x + rng.uniform(3.0, 15.0)
 
 
 def _add_headland(
@@ -245,13 +481,16 @@ def build_world(preset: FieldPreset, rows: int, rng: np.random.Generator) -> Wor
     Args:
         preset: nominal field parameters.
         rows: number of driven corridors, >= 1.
-        rng: the seeded generator (all randomness comes from it).
+        rng: the seeded generator (all randomness comes from it). Trellis, terrain slope,
+            clutter and field edges draw from a child spawned off it, so presets without them
+            give the same fields as before those existed.
 
     Returns:
         The world.
     """
     if rows < 1:
         raise ValueError(f"rows must be >= 1, got {rows}")
+    extra = rng.spawn(1)[0]
     jitter = preset.spacing_jitter
     length = preset.row_length_m * (1 + rng.uniform(-jitter, jitter))
     num_lines = rows + 1 + 2 * preset.outer_lines
@@ -259,6 +498,11 @@ def build_world(preset: FieldPreset, rows: int, rng: np.random.Generator) -> Wor
     lines = np.concatenate([[0.0], np.cumsum(gaps)])
     lines -= lines[preset.outer_lines]
     edges = lines[preset.outer_lines : preset.outer_lines + rows + 1]
+    slope = np.zeros(2)
+    if preset.slope_pct > 0:
+        # Rows mostly run along the contour or down the slope; the angle is drawn per seed.
+        angle = extra.uniform(0, 2 * np.pi)
+        slope = preset.slope_pct / 100 * np.array([np.cos(angle), np.sin(angle)])
     base = World(
         preset=preset,
         row_length_m=float(length),
@@ -275,29 +519,49 @@ def build_world(preset: FieldPreset, rows: int, rng: np.random.Generator) -> Wor
         shells=_array([], 6),
         shell_hit_probability=np.zeros(0),
         ground_waves=_ground_waves(preset, rng),
+        slope=slope,
+        roughness_m=preset.ground_roughness_m,
     )
     parts = _Parts()
-    add_line = _add_orchard_line if preset.kind == "orchard" else _add_tunnel_line
+    add_line = {"orchard": _add_orchard_line, "tunnel": _add_tunnel_line, "beds": _add_bed_line}
     for y in lines:
-        add_line(parts, base, preset, float(y), rng)
-    if preset.kind == "tunnel":
-        for y_left, y_right in pairwise(lines):
+        add_line[preset.kind](parts, base, preset, float(y), rng)
+        if preset.post_spacing_m > 0:
+            _add_trellis(parts, base, preset, float(y), extra)
+    if preset.covered:
+        span = preset.lines_per_span
+        leg = 0.45 if preset.kind == "tunnel" else 0.55
+        legs = lines[::span] + leg
+        if preset.kind == "beds":
+            for y in legs:
+                _add_hoops(
+                    parts,
+                    base.row_length_m,
+                    preset,
+                    float(y),
+                    lambda x, y=y: float(base.ground_height(x, y)),
+                )
+        for y_left, y_right in pairwise(legs if span > 1 else lines):
             half_width = (y_right - y_left) / 2
+            centre = (y_left + y_right) / 2 + (0.45 if span == 1 else 0.0)
             parts.shells.append(
                 (
                     -0.3,
                     length + 0.3,
-                    (y_left + y_right) / 2 + 0.45,
-                    0.0,
+                    centre,
+                    float(slope[1] * centre),
                     half_width,
                     preset.tunnel_height_m,
                 )
             )
             parts.shell_hit_probability.append(preset.plastic_hit_probability)
+            parts.shell_slope.append(float(slope[0]))
     boundaries = ("windbreak", "fence") if rng.random() < 0.5 else ("fence", "windbreak")
     y_range = (float(lines[0]), float(lines[-1]))
     for side, boundary in zip((-1, 1), boundaries, strict=True):
         _add_headland(parts, base, side, boundary, y_range, rng)
+    _add_clutter(parts, base, preset, lines, extra)
+    _add_side_edges(parts, base, preset.edges, y_range, extra)
     return World(
         preset=preset,
         row_length_m=base.row_length_m,
@@ -314,4 +578,9 @@ def build_world(preset: FieldPreset, rows: int, rng: np.random.Generator) -> Wor
         shells=_array(parts.shells, 6),
         shell_hit_probability=np.asarray(parts.shell_hit_probability, dtype=np.float64),
         ground_waves=base.ground_waves,
+        wires=_array(parts.wires, 6),
+        wire_material=np.asarray(parts.wire_material, dtype=np.int64),
+        slope=base.slope,
+        shell_slope=np.asarray(parts.shell_slope, dtype=np.float64),
+        roughness_m=base.roughness_m,
     )
