@@ -62,3 +62,23 @@ def test_missing_torch_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
     assert result.exit_code == 1
     text = " ".join(result.output.split())
     assert "pip install -e '.[train]'" in text and "pnpgap[train]" not in text
+
+
+def test_options_become_overrides_that_win_over_the_file(tmp_path: Path) -> None:
+    from pnpgap.training.run import option_overrides, resolve_train_config
+
+    odd = tmp_path / "a b: #1"
+    assert option_overrides() == []
+    assert option_overrides(data=[odd], epochs=2, no_slc=True) == [
+        f'data.train=["{odd}"]',
+        "train.epochs=2",
+        "model.slc=false",
+    ]
+    path = tmp_path / "c.yaml"
+    path.write_text("train:\n  epochs: 9\n  lr: 0.5\n")
+    resolved = resolve_train_config(
+        path, preset="ci-tiny", data=[odd], epochs=4, overrides=["train.epochs=5"]
+    )
+    assert resolved.data.train == (str(odd),)
+    assert resolved.train.epochs == 5 and resolved.train.lr == 0.5  # --set > option > file
+    assert resolve_train_config(path, epochs=4).train.epochs == 4

@@ -1,7 +1,8 @@
 """``pnpgap train``: train PointNetPGAP(-SLC) from a preset, a YAML config and overrides.
 
-A thin wrapper over :func:`training.trainer.train`; torch and ``training`` are imported inside
-the command body so ``pnpgap --help`` stays instant and the runtime install works without torch.
+A thin wrapper over :func:`pnpgap.training.run.resolve_train_config` and
+:func:`~pnpgap.training.run.run_training`; torch and the training side are imported inside the
+command body so ``pnpgap --help`` stays instant and the runtime install works without torch.
 """
 
 from __future__ import annotations
@@ -81,52 +82,26 @@ def train_command(
 ) -> None:
     """Train a descriptor network; writes best.pt, last.pt, config.yaml and metrics beside them."""
     config_module = import_torch_side("pnpgap.training.config", what="pnpgap train")
-    trainer = import_torch_side("pnpgap.training.trainer", what="pnpgap train")
-
-    cli_sets = list(overrides)
-    # Options are applied as --set overrides after the YAML file, so they win over it.
-    extra: list[str] = []
-    if data:
-        extra.append("data.train=" + _yaml_list(data))
-    if val:
-        extra.append("data.val=" + _yaml_list(val))
-    if test:
-        extra.append("data.test=" + _yaml_list(test))
-    if out is not None:
-        extra.append(f"train.out_dir={_yaml_str(out)}")
-    if device is not None:
-        extra.append(f"train.device={device}")
-    if epochs is not None:
-        extra.append(f"train.epochs={epochs}")
-    if no_slc:
-        extra.append("model.slc=false")
-    resolved = config_module.load_config(config, preset=preset, overrides=[*extra, *cli_sets])
+    run = import_torch_side("pnpgap.training.run", what="pnpgap train")
+    resolved = run.resolve_train_config(
+        config,
+        preset=preset,
+        overrides=overrides,
+        data=data,
+        val=val,
+        test=test,
+        out=out,
+        device=device,
+        epochs=epochs,
+        no_slc=no_slc,
+    )
     if print_config:
         typer.echo(config_module.config_to_yaml(resolved), nl=False)
         return
     _install_logging()
-    distributed = trainer.setup_distributed(resolved.train.device)
-    main_process = True
-    try:
-        if distributed:
-            dist = import_torch_side("torch.distributed", what="pnpgap train")
-            main_process = dist.get_rank() == 0
-        result = trainer.train(resolved, resume=resume)
-    finally:
-        if distributed:
-            trainer.teardown_distributed()
-    if main_process:
-        _print_summary(result)
-
-
-def _yaml_str(path: Path) -> str:
-    import json
-
-    return json.dumps(str(path))  # JSON strings are valid YAML scalars, quotes included
-
-
-def _yaml_list(paths: list[Path]) -> str:
-    return "[" + ", ".join(_yaml_str(p) for p in paths) + "]"
+    done = run.run_training(resolved, resume=resume)
+    if done.main_process:
+        _print_summary(done.result)
 
 
 def _print_summary(result: Any) -> None:
