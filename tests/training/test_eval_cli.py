@@ -55,7 +55,7 @@ def test_eval_with_onnx_writes_table_json_and_plots(tmp_path: Path, tiny_model: 
     assert run["num_queries"] > 0 and len(run["query_indices"]) == run["num_counted"]
     assert payload["settings"]["models"] == {"tiny": "onnx"}
     names = sorted(p.name for p in plots.iterdir())
-    assert names == ["seq_matches_0.png", "seq_recall.png", "seq_segments.png"]
+    assert names == ["seq_matches_0.png", "seq_recall.png", "seq_scores_0.png", "seq_segments.png"]
     assert all((plots / n).read_bytes()[:4] == b"\x89PNG" for n in names)
 
 

@@ -47,6 +47,26 @@ def _check_folds(values: list[str]) -> list[str]:
     return values
 
 
+def _baselines(value: str | None) -> list[str]:
+    """Comma list of baseline names, each a key of ``baselines.BASELINES``."""
+    if not value:
+        return []
+    from pnpgap.training.evaluation.baselines import BASELINES
+
+    names = [part.strip() for part in value.split(",") if part.strip()]
+    unknown = [n for n in names if n not in BASELINES]
+    if unknown or not names:
+        raise typer.BadParameter(
+            f"unknown baseline(s) {unknown or [value]}; choose from {', '.join(BASELINES)}"
+        )
+    return names
+
+
+def _check_baselines(value: str | None) -> str | None:
+    _baselines(value)
+    return value
+
+
 @app.command("eval")
 def eval_command(
     sequences: list[Path] = typer.Argument(
@@ -95,6 +115,19 @@ def eval_command(
         "cpu", "--device", help="Torch device for --checkpoint (cpu, cuda)."
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars."),
+    pr: bool = typer.Option(
+        False,
+        "--pr",
+        help="Precision-recall over every scan (F1max, R@95/99/100%P): table, --json, and "
+        "<seq>_precision_recall.png in --plots (default folder eval_plots).",
+    ),
+    baselines: str | None = typer.Option(
+        None,
+        "--baselines",
+        callback=_check_baselines,
+        help="Comma list run beside the models on the same queries: scancontext, "
+        "scancontext-exhaustive, mapclosures, mapclosures-aggregated, pipeline, rerank.",
+    ),
 ) -> None:
     """Recall@1, Recall@1%, the authors' Recall@max(25,1%), the Recall@k curve and per-segment
     Recall@1 of each model on each sequence (database = scans before the query minus the
@@ -109,8 +142,13 @@ def eval_command(
         pnpgap eval kitti/00 kitti/05 --model model.onnx --no-segments --json kitti.json
 
         pnpgap eval data/ --fold a=runs/a/best.pt --fold b=runs/b/best.pt
+
+        pnpgap eval data/synth --model model.onnx --pr --baselines scancontext,pipeline
     """
-    if bool(fold) == bool(checkpoint or model):
+    baseline_names = _baselines(baselines)
+    if fold and (pr or baseline_names):
+        raise typer.BadParameter("--pr and --baselines work with --model/--checkpoint, not --fold")
+    if bool(fold) == bool(checkpoint or model) and not (baseline_names and not fold):
         raise typer.BadParameter(
             "give at least one --checkpoint or --model, or --fold SEQ=MODEL for every held-out "
             "sequence (not both)",
@@ -134,6 +172,27 @@ def eval_command(
         "threads": threads,
         "show_progress": progress,
     }
+    if not fold and (pr or baseline_names or plots is not None):
+        # Every scan's top-1 score is needed for precision-recall and the score histograms.
+        from pnpgap.training.evaluation.baselines_eval import evaluate_models_and_baselines
+
+        methods = evaluate_models_and_baselines(
+            sequences,
+            [*checkpoint, *model],
+            baseline_names,
+            settings=settings,
+            device=device,
+            threads=threads,
+            show_progress=progress,
+        )
+        methods.print(console)
+        if json_path is not None:
+            console.print(f"wrote {methods.write_json(json_path)}")
+        folder = plots if plots is not None else (Path("eval_plots") if pr else None)
+        if folder is not None:
+            written = methods.write_plots(folder, precision_recall=pr)
+            console.print(f"wrote {', '.join(str(p) for p in written)}")
+        return
     if fold:
         report = evaluate_fold_models(sequences, dict(_folds(fold)), name=fold_name, **common)
     else:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,7 +34,13 @@ from pnpgap.training.sequences import SequenceData
 from pnpgap_infer.io import read_scan
 from pnpgap_infer.progress import track
 
-__all__ = ["MethodResult", "evaluate_methods", "methods_summary"]
+__all__ = [
+    "MethodResult",
+    "MethodsReport",
+    "evaluate_methods",
+    "evaluate_models_and_baselines",
+    "methods_summary",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -200,3 +207,171 @@ def methods_summary(
         },
         "mean": mean,
     }
+
+
+#: Score axis name of each method family in the histogram.
+_SCORE_NAMES = {"peer": "inlier count", "handcrafted": "1 - Scan Context distance"}
+
+
+@dataclass(frozen=True)
+class MethodsReport:
+    """Models and baselines on the same sequences: tables, JSON and plots in one place.
+
+    Attributes:
+        sequences: the evaluated sequences.
+        results: method name -> {sequence name -> MethodResult}.
+        sources: method name -> where it came from ("onnx", "checkpoint", a baseline's name).
+        settings: the protocol (an ``orchestration.ProtocolSettings``).
+    """
+
+    sequences: tuple[SequenceData, ...]
+    results: dict[str, dict[str, MethodResult]]
+    sources: dict[str, str]
+    settings: Any
+
+    def eval_report(self) -> Any:
+        """The recall part as an ``orchestration.EvalReport`` (same tables and plots)."""
+        from pnpgap.training.evaluation.orchestration import EvalReport
+
+        runs = {name: {s: r.result for s, r in per.items()} for name, per in self.results.items()}
+        return EvalReport(
+            sequences=self.sequences, runs=runs, sources=self.sources, settings=self.settings
+        )
+
+    def print(self, console: Any = None) -> None:
+        """The recall tables, then one methods table per sequence and the MEAN table."""
+        from pnpgap.training.evaluation.report import methods_mean_table, methods_table
+        from rich.console import Console
+
+        console = console or Console()
+        self.eval_report().print(console)
+        for seq in self.sequences:
+            per_seq = {name: per[seq.name] for name, per in self.results.items()}
+            console.print(methods_table(per_seq, title=f"{seq.name}: all methods"))
+        if len(self.sequences) > 1:
+            console.print(methods_mean_table(methods_summary(self.results)))
+
+    def to_dict(self, *, include_curve: bool = True) -> dict[str, Any]:
+        """The recall JSON of ``pnpgap eval`` plus ``methods`` (precision-recall and timing)."""
+        payload: dict[str, Any] = self.eval_report().to_dict(include_matches=True)
+        payload["methods"] = methods_summary(self.results, include_curve=include_curve)
+        return payload
+
+    def write_json(self, path: str | Path, *, include_curve: bool = True) -> Path:
+        """Publish :meth:`to_dict` atomically."""
+        import json
+
+        from pnpgap_infer.atomic import write_text_atomic
+
+        return write_text_atomic(path, json.dumps(self.to_dict(include_curve=include_curve)))
+
+    def write_plots(self, folder: str | Path, *, precision_recall: bool = True) -> list[Path]:
+        """The recall plots, each method's top-1 score histogram (``<seq>_scores_<i>.png``)
+        and, with ``precision_recall``, ``<seq>_precision_recall.png``."""
+        from pnpgap.training.evaluation.plots import plot_precision_recall, plot_score_histogram
+
+        out = Path(folder)
+        written = self.eval_report().write_plots(out)
+        for seq in self.sequences:
+            per_seq = {name: per[seq.name] for name, per in self.results.items()}
+            for index, (name, item) in enumerate(per_seq.items()):
+                written.append(
+                    plot_score_histogram(
+                        item.top1,
+                        out / f"{seq.name}_scores_{index}.png",
+                        title=f"{seq.name} {name}: top-1 score over every scan",
+                        score_name=_SCORE_NAMES.get(item.kind, "similarity"),
+                    )
+                )
+            if precision_recall:
+                written.append(
+                    plot_precision_recall(
+                        {name: item.pr for name, item in per_seq.items()},
+                        out / f"{seq.name}_precision_recall.png",
+                        title=f"{seq.name}: loop-closure precision-recall",
+                    )
+                )
+        return written
+
+
+def evaluate_models_and_baselines(
+    sequences: Sequence[str | Path | SequenceData],
+    models: Sequence[str | Path],
+    baselines: Sequence[str] = (),
+    *,
+    settings: Any = None,
+    device: str = "cpu",
+    threads: int | None = None,
+    show_progress: bool = False,
+) -> MethodsReport:
+    """Each model (``.onnx`` or checkpoint) and each named baseline on the same sequences.
+
+    Model-based baselines (``rerank``, ``pipeline``) use the first model; ``pipeline`` needs
+    it to be ``.onnx`` (the runtime loads ONNX only); with no model they use the shipped one.
+
+    Raises:
+        ValueError: an unknown baseline name (the valid ones are listed).
+    """
+    from pnpgap.training.evaluation.baselines import (
+        BASELINES,
+        DescriptorMethod,
+        make_baseline,
+    )
+    from pnpgap.training.evaluation.orchestration import (
+        ProtocolSettings,
+        load_embedder,
+        load_sequences,
+        unique_run_names,
+    )
+
+    unknown = [b for b in baselines if b not in BASELINES]
+    if unknown:
+        raise ValueError(f"unknown baseline(s) {unknown}; choose from {', '.join(BASELINES)}")
+    settings = settings or ProtocolSettings()
+    loaded = load_sequences(sequences)
+    names = unique_run_names(list(models))
+    embedders = [
+        load_embedder(m, name=n, device=device, threads=threads)
+        for m, n in zip(models, names, strict=True)
+    ]
+    first_model = Path(models[0]) if models else None
+    if any(BASELINES[b].needs_model for b in baselines) and not embedders:
+        from pnpgap_infer.assets import default_model_path
+
+        first_model = default_model_path()
+        embedders_for_baselines = [load_embedder(first_model, name="default", threads=threads)]
+    else:
+        embedders_for_baselines = embedders
+    pipeline_model = first_model if first_model and first_model.suffix == ".onnx" else None
+    if "pipeline" in baselines and first_model is not None and pipeline_model is None:
+        raise ValueError(
+            f"{first_model}: the pipeline baseline runs the ONNX runtime; give an .onnx model first"
+        )
+
+    def make() -> list[Method]:
+        methods: list[Method] = [DescriptorMethod(e) for e in embedders]
+        for name in baselines:
+            methods.append(
+                make_baseline(
+                    name,
+                    embedder=embedders_for_baselines[0] if embedders_for_baselines else None,
+                    model=pipeline_model,
+                )
+            )
+        return methods
+
+    results = evaluate_methods(
+        loaded,
+        make,
+        window_frames=settings.window_frames,
+        radius_m=settings.radius_m,
+        top_k=settings.top_k,
+        use_segments=settings.use_segments,
+        show_progress=show_progress,
+    )
+    sources = {e.name: e.source for e in embedders}
+    probe = make()
+    sources.update({m.name: f"baseline ({m.kind})" for m in probe[len(embedders) :]})
+    return MethodsReport(
+        sequences=tuple(loaded), results=results, sources=sources, settings=settings
+    )

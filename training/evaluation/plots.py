@@ -13,12 +13,19 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from pnpgap.training.evaluation.precision_recall import PrecisionRecall, Top1Matches
 from pnpgap.training.evaluation.protocol import RetrievalResult
 
 from pnpgap_infer.atomic import atomic_path
 from pnpgap_infer.hints import needs
 
-__all__ = ["plot_recall_curves", "plot_segment_recall", "plot_trajectory_matches"]
+__all__ = [
+    "plot_precision_recall",
+    "plot_recall_curves",
+    "plot_score_histogram",
+    "plot_segment_recall",
+    "plot_trajectory_matches",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -159,7 +166,8 @@ def plot_trajectory_matches(
             name = "outside" if label < 0 else f"S{int(label) + 1}"
             axes.scatter(pos[members, 0], pos[members, 1], s=16, color=colour, label=name)
         for is_true, colour in ((True, "tab:green"), (False, "tab:red")):
-            chosen = result.top1_is_true == is_true
+            # A top-1 of -1 means the method returned no place: nothing to draw.
+            chosen = (result.top1_is_true == is_true) & (result.top1_indices >= 0)
             if not chosen.any():
                 continue
             segments_xy = np.stack(
@@ -183,6 +191,109 @@ def plot_trajectory_matches(
         axes.set_ylabel("y (m)")
         axes.set_title(f"{title}: Recall@1 {100 * result.recall_at_1:.1f}%")
         axes.legend(loc="best", fontsize="small", markerscale=1.5)
+        return _save(figure, path)
+    finally:
+        plt.close(figure)
+
+
+def plot_precision_recall(
+    curves: Mapping[str, PrecisionRecall], path: str | Path, *, title: str = "Precision-recall"
+) -> Path:
+    """Precision against recall over every scan, one line per method, F1max marked.
+
+    Args:
+        curves: method name -> its :class:`PrecisionRecall`.
+        path: output PNG.
+        title: figure title.
+
+    Returns:
+        The written path.
+    """
+    if not curves:
+        raise ValueError("plot_precision_recall needs at least one curve")
+    plt = _pyplot()
+    figure, axes = plt.subplots(figsize=(6, 5))
+    try:
+        for name, pr in curves.items():
+            label = f"{name} (F1max {pr.f1_max:.2f}, R@95%P {pr.recall_at_precision[0.95]:.2f})"
+            (line,) = axes.plot(100 * pr.recall, 100 * pr.precision, drawstyle="steps-post")
+            line.set_label(label)
+            if pr.f1_max > 0:
+                best = int(np.argmax(_f1(pr)))
+                axes.scatter(
+                    [100 * pr.recall[best]], [100 * pr.precision[best]], color=line.get_color()
+                )
+        axes.axhline(95, color="grey", linestyle=":", linewidth=0.8)
+        axes.set_xlabel("recall (%) over scans with a true revisit")
+        axes.set_ylabel("precision (%) over accepted top-1 answers")
+        axes.set_xlim(0, 100)
+        axes.set_ylim(0, 101)
+        axes.set_title(title)
+        axes.grid(True, alpha=0.3)
+        axes.legend(loc="lower left", fontsize="small")
+        return _save(figure, path)
+    finally:
+        plt.close(figure)
+
+
+def _f1(pr: PrecisionRecall) -> npt.NDArray[np.float64]:
+    total = pr.precision + pr.recall
+    return np.divide(2 * pr.precision * pr.recall, total, out=np.zeros_like(total), where=total > 0)
+
+
+def plot_score_histogram(
+    matches: Top1Matches,
+    path: str | Path,
+    *,
+    title: str = "Top-1 score",
+    score_name: str = "similarity",
+    bins: int = 50,
+) -> Path:
+    """Histograms of the top-1 score of true matches, false matches and no-revisit scans.
+
+    A descriptor that separates places puts the true matches to the right of both false
+    groups; overlapping histograms mean no threshold can accept closures safely.
+
+    Args:
+        matches: every scan's labelled top-1 (:func:`~.precision_recall.label_top1`).
+        path: output PNG.
+        title: figure title.
+        score_name: the x-axis label (e.g. "similarity", "inliers").
+        bins: histogram bins over the common range.
+
+    Returns:
+        The written path.
+    """
+    groups = matches.split_scores()
+    values = np.concatenate([v for v in groups.values()]) if groups else np.zeros(0)
+    plt = _pyplot()
+    figure, axes = plt.subplots(figsize=(6, 4))
+    try:
+        if len(values):
+            low, high = float(values.min()), float(values.max())
+            edges = np.linspace(low, high if high > low else low + 1e-6, bins + 1)
+            colours = {
+                "true": "tab:green",
+                "false (revisit existed)": "tab:red",
+                "false (no revisit)": "tab:grey",
+            }
+            for name, group in groups.items():
+                if not len(group):
+                    continue
+                median = float(np.median(group))
+                axes.hist(
+                    group,
+                    bins=edges,
+                    histtype="step",
+                    linewidth=1.5,
+                    color=colours[name],
+                    label=f"{name}: {len(group)}, median {median:.4f}",
+                )
+        axes.set_xlabel(f"top-1 {score_name}")
+        axes.set_ylabel("scans")
+        axes.set_title(title)
+        axes.grid(True, alpha=0.3)
+        axes.legend(loc="upper left", fontsize="small")
         return _save(figure, path)
     finally:
         plt.close(figure)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 from pnpgap.training.evaluation.protocol import RetrievalResult
@@ -13,6 +14,8 @@ __all__ = [
     "METRICS",
     "fold_table",
     "mean_over_folds",
+    "methods_mean_table",
+    "methods_table",
     "print_results",
     "results_table",
     "segment_table",
@@ -120,3 +123,63 @@ def print_results(
     out.print(results_table(results))
     if any(len(r.per_segment_recall_at_1) > 1 for r in results.values()):
         out.print(segment_table(results))
+
+
+def _ms(value: float) -> str:
+    return "-" if np.isnan(value) else f"{value:.2f}"
+
+
+def methods_table(results: Mapping[str, Any], *, title: str = "Methods") -> Table:
+    """One row per method on one sequence: recall protocol, precision-recall and time.
+
+    Args:
+        results: method name -> :class:`~.baselines_eval.MethodResult`.
+    """
+    table = Table(title=title)
+    for column in (
+        "method",
+        "queries (counted/total)",
+        "R@1 %",
+        "R@1% %",
+        "F1max",
+        "R@95%P %",
+        "R@100%P %",
+        "ms/query",
+    ):
+        table.add_column(column, justify="left" if column == "method" else "right")
+    for name, item in results.items():
+        result, pr = item.result, item.pr
+        table.add_row(
+            name,
+            f"{result.num_counted}/{result.num_queries}",
+            _pct(result.recall_at_1),
+            _pct(result.recall_at_1pct),
+            f"{pr.f1_max:.3f}",
+            _pct(pr.recall_at_precision[0.95]),
+            _pct(pr.recall_at_precision[1.0]),
+            _ms(item.timing["ms_per_query"]),
+        )
+    table.caption = (
+        "R@1, R@1%: the paper's protocol; F1max, R@xx%P: precision-recall over every scan "
+        "(an accepted top-1 of a scan without a revisit is a false positive); ms/query: "
+        "describing one scan plus searching, on this machine"
+    )
+    return table
+
+
+def methods_mean_table(summary: Mapping[str, Any], *, title: str = "MEAN over sequences") -> Table:
+    """The ``mean`` block of :func:`~.baselines_eval.methods_summary` as a table."""
+    table = Table(title=title)
+    for column in ("method", "R@1 %", "R@1% %", "F1max", "R@95%P %", "R@100%P %", "ms/query"):
+        table.add_column(column, justify="left" if column == "method" else "right")
+    for name, mean in summary["mean"].items():
+        table.add_row(
+            name,
+            _pct(mean["recall_at_1"]),
+            _pct(mean["recall_at_1pct"]),
+            f"{mean['f1_max']:.3f}",
+            _pct(mean["recall_at_95p"]),
+            _pct(mean["recall_at_100p"]),
+            _ms(mean["ms_per_query"]),
+        )
+    return table
