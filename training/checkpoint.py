@@ -85,6 +85,8 @@ class LoadedCheckpoint:
         source: "pnpgap" (our format) or "authors" (imported from their trainer).
         optimizer_state: the optimiser's ``state_dict`` when saved (for ``--resume``).
         path: the file it was read from.
+        resume_state: what an exact ``--resume`` restores besides weights and optimiser (RNG
+            states of torch/numpy/python, data-order seed, world size); empty when not saved.
     """
 
     model: PlaceModel
@@ -100,6 +102,7 @@ class LoadedCheckpoint:
     source: str
     optimizer_state: dict[str, Any] | None = None
     path: Path = field(default_factory=Path)
+    resume_state: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -124,9 +127,14 @@ def build_place_model(
 
 
 def _plain(value: Any) -> Any:
-    """Recursively turn tuples/Paths/numpy scalars into types ``weights_only`` loading accepts."""
+    """Recursively turn tuples/Paths/numpy scalars into types ``weights_only`` loading accepts.
+
+    Integer keys stay integers: an optimiser's ``state_dict`` indexes its per-parameter state by
+    int, and ``load_state_dict`` silently drops state stored under string keys (Adam's moments
+    would restart from zero on ``--resume``).
+    """
     if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
+        return {k if isinstance(k, int) else str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [_plain(v) for v in value]
     if isinstance(value, Path):
@@ -155,6 +163,7 @@ def save_checkpoint(
     epoch: int,
     metrics: dict[str, Any],
     optimizer_state: dict[str, Any] | None = None,
+    resume_state: dict[str, Any] | None = None,
 ) -> Path:
     """Write a checkpoint atomically (temp file in the same folder, then ``os.replace``).
 
@@ -188,6 +197,8 @@ def save_checkpoint(
         "metrics": _plain(metrics),
         "train_config": _plain(train_config),
     }
+    if resume_state is not None:
+        payload["resume_state"] = _plain(resume_state)
     with atomic_path(path) as temp:
         torch.save(payload, temp)
     logger.debug("saved checkpoint %s (epoch %d)", path, epoch)
@@ -386,4 +397,5 @@ def load_checkpoint(
         source=source,
         optimizer_state=payload.get("optimizer"),
         path=path,
+        resume_state=dict(payload.get("resume_state") or {}),
     )

@@ -21,6 +21,7 @@ from pnpgap_infer.contract import DESCRIPTOR_DIM, NUM_POINTS, PreprocessConfig
 from pnpgap_infer.errors import PnpgapError
 
 __all__ = [
+    "CPU_SMALL_BEFORE",
     "PRESETS",
     "ConfigError",
     "DataConfig",
@@ -41,6 +42,7 @@ SELECT_ON = ("val", "test", "none")
 DEVICES = ("cpu", "cuda", "auto")
 NEGATIVE_RULES = ("paper", "authors")
 NEGATIVE_SAMPLINGS = ("random", "authors")
+CACHE_DTYPES = ("float32", "float16")
 
 
 class ConfigError(PnpgapError):
@@ -76,6 +78,9 @@ class DataConfig:
     center: bool = False
     cache_dir: str | None = None  # default: <out_dir>/cache
     cache_resamplings: int = 4  # preprocessed random resamplings kept per training scan
+    # Storage of the training caches; float16 halves their size (validation caches stay float32,
+    # so validation sees exactly what the runtime feeds the model).
+    cache_dtype: str = "float32"
     rotation: str = "continuous"  # random z rotation: continuous | authors {0,pi,pi/2,-pi/2,pi}
     shuffle_points: bool = True
     segment_labels: str = "offset"  # how labels of several sequences become SLC classes
@@ -93,6 +98,7 @@ class DataConfig:
         _check_min("data.roi_frames", self.roi_frames, 0)
         _check_min("data.positive_radius_m", self.positive_radius_m, 0, strict=True)
         _check_choice("data.rotation", self.rotation, ROTATIONS)
+        _check_choice("data.cache_dtype", self.cache_dtype, CACHE_DTYPES)
         _check_choice("data.segment_labels", self.segment_labels, SEGMENT_LABELLINGS)
         _check_choice("data.negative_rule", self.negative_rule, NEGATIVE_RULES)
         _check_choice("data.negative_sampling", self.negative_sampling, NEGATIVE_SAMPLINGS)
@@ -159,8 +165,9 @@ class LossConfig:
     margin: float = 0.5
     alpha: float = 0.5
     num_negatives: int = 20  # m, negatives mined per tuple
-    # Each tuple's own negatives put into the batch's shared pool (None = all m). Every anchor
-    # then uses every pool member the mining rule allows, so it sees at least these.
+    # Each tuple's own negatives put into the batch's shared pool (None = all m, 0 = none: the
+    # other tuples' anchors and positives are the only negatives). Every anchor uses every pool
+    # member the mining rule allows, so it sees at least its own ones.
     pool_negatives: int | None = None
     cross_sequence_negatives: bool = False  # different sequences may show the same field
 
@@ -170,7 +177,7 @@ class LossConfig:
             raise ConfigError(f"loss.alpha must be in [0, 1], got {self.alpha}")
         _check_min("loss.num_negatives", self.num_negatives, 1)
         if self.pool_negatives is not None:
-            _check_min("loss.pool_negatives", self.pool_negatives, 1)
+            _check_min("loss.pool_negatives", self.pool_negatives, 0)
 
 
 @dataclass(frozen=True)
@@ -248,18 +255,28 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {
         "train": {"device": "auto", "batch_tuples": 8, "patience": 20},
     },
-    # Tens of minutes on a 2-core CPU: fewer points, a small shared pool of negatives, higher lr.
+    # Tens of minutes on a 2-core CPU: fewer points, higher lr, and negatives shared in the batch:
+    # each tuple brings only its anchor and positive, every other tuple's scans are its negatives
+    # (about 2 scans forwarded per tuple instead of 5). Point order is not shuffled: the network
+    # is permutation invariant and BatchNorm statistics pool all points, so it changes nothing.
+    # `pnpgap bench train` times this against CPU_SMALL_BEFORE (the preset's earlier values).
     "cpu-small": {
-        "data": {"num_points": 2048, "cache_resamplings": 4, "roi_frames": 30},
-        "loss": {"pool_negatives": 3},
+        "data": {
+            "num_points": 2048,
+            "cache_resamplings": 4,
+            "cache_dtype": "float16",
+            "roi_frames": 30,
+            "shuffle_points": False,
+        },
+        "loss": {"pool_negatives": 0},
         "train": {
             "epochs": 30,
             "lr": 1e-3,
-            "batch_tuples": 8,
+            "batch_tuples": 16,
             "patience": 8,
             "device": "cpu",
             "threads": 2,
-            "max_steps_per_epoch": 40,
+            "max_steps_per_epoch": 20,  # 320 tuples per epoch, as before
         },
     },
     # Seconds: CI and tests.
@@ -278,6 +295,17 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         },
     },
 }
+
+
+# The cpu-small preset's earlier values (per-tuple negatives, float32 cache, shuffled points), as
+# overrides on top of it: the "before" side of `pnpgap bench train`.
+CPU_SMALL_BEFORE: tuple[str, ...] = (
+    "data.cache_dtype=float32",
+    "data.shuffle_points=true",
+    "loss.pool_negatives=3",
+    "train.batch_tuples=8",
+    "train.max_steps_per_epoch=40",
+)
 
 
 def _plain(value: Any) -> Any:

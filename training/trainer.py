@@ -8,7 +8,10 @@ Recall@1 every epoch with early stopping. Differences from the authors' trainer,
   :mod:`training.datasets.tuples`), and every anchor uses every valid in-batch negative;
 * validation runs on a sequence that is not the test sequence unless ``select_on: test``
   (the authors select the model on the test sequence; we offer it only explicitly);
-* scans are preprocessed once into a cache (:mod:`training.datasets.cache`).
+* scans are preprocessed once into a cache (:mod:`training.datasets.cache`);
+* ``last.pt`` is written every epoch with the optimiser, early-stopping state and the RNG states
+  of torch, numpy and python; the data order and augmentation of epoch e are drawn from
+  generators seeded by (seed, e, rank), so ``--resume`` continues exactly as a straight run.
 
 Multi-process data parallel: start with ``torchrun --nproc_per_node=K -m pnpgap.training ...``; the
 entry point initialises ``torch.distributed`` (gloo on CPU, nccl on CUDA) and this module shards
@@ -23,6 +26,7 @@ import io
 import json
 import logging
 import math
+import random
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -40,6 +44,7 @@ from torch.utils.data import DistributedSampler
 
 from pnpgap_infer.atomic import write_text_atomic
 from pnpgap_infer.errors import ModelFileError
+from pnpgap_infer.progress import track
 
 from .checkpoint import _plain, build_place_model, load_checkpoint, save_checkpoint
 from .config import ConfigError, ExperimentConfig, save_config
@@ -48,7 +53,16 @@ from .datasets.augment import augment_points
 from .losses import batched_lazy_triplet_loss, combined_loss, segment_loss
 from .models.place_model import PlaceModel
 
-__all__ = ["TrainResult", "embed_scans", "setup_distributed", "teardown_distributed", "train"]
+__all__ = [
+    "PHASES",
+    "TrainResult",
+    "build_tuple_dataset",
+    "embed_scans",
+    "setup_distributed",
+    "teardown_distributed",
+    "train",
+    "train_step",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -58,6 +72,8 @@ CONFIG_NAME = "config.yaml"
 METRICS_CSV = "metrics.csv"
 METRICS_JSONL = "metrics.jsonl"
 DEFAULT_EVAL_WINDOW = 600
+# The phases of one optimiser step, as timed by `train_step(timings=...)` and `pnpgap bench train`.
+PHASES = ("data", "augment", "forward", "loss", "backward", "optimiser")
 
 
 @dataclass(frozen=True)
@@ -317,16 +333,7 @@ def _tensorboard(enabled: bool, out_dir: Path) -> Any:
 
 
 def _progress(items: list[list[int]], show: bool, desc: str) -> Iterator[list[int]]:
-    if not show:
-        yield from items
-        return
-    from tqdm import tqdm
-
-    bar = tqdm(items, desc=desc, unit="step", leave=False)
-    try:
-        yield from bar
-    finally:
-        bar.close()
+    yield from track(items, description=desc, show_progress=show)
 
 
 def _amp_dtype(config: ExperimentConfig, device: torch.device) -> torch.dtype | None:
@@ -336,7 +343,25 @@ def _amp_dtype(config: ExperimentConfig, device: torch.device) -> torch.dtype | 
     return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
 
 
-def _train_step(
+class _PhaseClock:
+    """Adds the seconds since the previous lap to ``sums[phase]``; does nothing without sums."""
+
+    def __init__(self, sums: dict[str, float] | None, device: torch.device) -> None:
+        self.sums = sums
+        self.sync = sums is not None and device.type == "cuda"
+        self.last = time.perf_counter() if sums is not None else 0.0
+
+    def lap(self, phase: str) -> None:
+        if self.sums is None:
+            return
+        if self.sync:
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.sums[phase] = self.sums.get(phase, 0.0) + now - self.last
+        self.last = now
+
+
+def train_step(
     net: nn.Module,
     batch: TupleBatch,
     optimizer: torch.optim.Optimizer,
@@ -345,15 +370,24 @@ def _train_step(
     device: torch.device,
     amp_dtype: torch.dtype | None,
     generator: torch.Generator,
+    *,
+    timings: dict[str, float] | None = None,
 ) -> tuple[float, float, float]:
-    """One optimiser step on one pool of scans; returns (loss, triplet, segment) values."""
+    """One optimiser step on one pool of scans; returns (loss, triplet, segment) values.
+
+    ``timings``, when given, accumulates the seconds of each phase of :data:`PHASES` after
+    "data" (the caller times building the batch), so the benchmark times the trainer's own code.
+    """
     dc, lc = config.data, config.loss
+    clock = _PhaseClock(timings, device)
     points, labels, anchors, positives, mask = to_torch_batch(batch, device)
     points = augment_points(
         points, rotation=dc.rotation, shuffle=dc.shuffle_points, generator=generator
     )
+    clock.lap("augment")
     with _autocast(device, amp_dtype):
         descriptors, log_probs = net(points)
+    clock.lap("forward")
     descriptors = descriptors.float()  # losses in fp32 whatever the autocast dtype
     lt = batched_lazy_triplet_loss(
         descriptors[anchors], descriptors[positives], descriptors, mask, lc.margin
@@ -361,17 +395,98 @@ def _train_step(
     ls = segment_loss(log_probs.float(), labels) if log_probs is not None else None
     loss = combined_loss(lt, ls, lc.alpha)
     loss_value = float(loss.detach())
+    clock.lap("loss")
     if not math.isfinite(loss_value):
         return loss_value, float("nan"), float("nan")  # caller stops before weights are hit
     optimizer.zero_grad(set_to_none=True)
     if scaler is not None:
         scaler.scale(loss).backward()
+        clock.lap("backward")
         scaler.step(optimizer)
         scaler.update()
     else:
         loss.backward()
+        clock.lap("backward")
         optimizer.step()
+    clock.lap("optimiser")
     return loss_value, float(lt.detach()), float(ls.detach()) if ls is not None else 0.0
+
+
+def build_tuple_dataset(
+    config: ExperimentConfig, sequences: Sequence[SequenceData], caches: Sequence[Any]
+) -> TupleDataset:
+    """The training tuples of ``sequences`` as the config's data and loss sections ask."""
+    dc, lc = config.data, config.loss
+    return TupleDataset(
+        sequences,
+        caches,
+        num_negatives=lc.num_negatives,
+        pool_negatives=lc.pool_negatives,
+        positive_radius_m=dc.positive_radius_m,
+        negative_radius_m=dc.negative_radius_m,
+        roi_frames=dc.roi_frames,
+        anchor_spacing_m=dc.anchor_spacing_m,
+        negative_rule=dc.negative_rule,
+        negative_sampling=dc.negative_sampling,
+        use_shipped_tuples=dc.use_shipped_tuples,
+        segment_labelling=dc.segment_labels,
+        cross_sequence_negatives=lc.cross_sequence_negatives,
+        seed=config.train.seed,
+    )
+
+
+def _rng_state(device: torch.device) -> dict[str, Any]:
+    """The global RNG states of torch (CPU and CUDA), numpy and python, checkpoint-safe."""
+    _, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)  # type: ignore[misc]
+    version, internal, gauss_next = random.getstate()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "python": {"version": int(version), "state": list(internal), "gauss_next": gauss_next},
+    }
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _restore_rng_state(state: dict[str, Any], device: torch.device) -> None:
+    torch.set_rng_state(state["torch"])
+    numpy_state = state["numpy"]
+    np.random.set_state(
+        (
+            "MT19937",
+            numpy_state["keys"].numpy().astype(np.uint32),
+            int(numpy_state["pos"]),
+            int(numpy_state["has_gauss"]),
+            float(numpy_state["cached_gaussian"]),
+        )
+    )
+    py = state["python"]
+    random.setstate((int(py["version"]), tuple(int(v) for v in py["state"]), py["gauss_next"]))
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
+def _check_resume_order(state: dict[str, Any], seed: int, world: int, path: Path) -> None:
+    """Warn when a resumed run cannot draw the data order a straight run would have drawn."""
+    if not state:
+        logger.warning("%s has no resume state (older run): RNG states are not restored", path)
+        return
+    if int(state.get("seed", seed)) != seed or int(state.get("world", world)) != world:
+        logger.warning(
+            "%s was written with seed %s on %s process(es), this run uses seed %d on %d: the "
+            "data order after resuming differs from a straight run",
+            path,
+            state.get("seed"),
+            state.get("world"),
+            seed,
+            world,
+        )
 
 
 def train(config: ExperimentConfig, *, resume: bool = False) -> TrainResult:
@@ -399,7 +514,7 @@ def train(config: ExperimentConfig, *, resume: bool = False) -> TrainResult:
 
 
 def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult:
-    tc, dc, lc, mc = config.train, config.data, config.loss, config.model
+    tc, dc, mc = config.train, config.data, config.model
     out_dir = Path(tc.out_dir)
     last_path, best_path = out_dir / LAST_NAME, out_dir / BEST_NAME
     if not dc.train:
@@ -424,7 +539,7 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
     preprocess = dc.preprocess()
     cache_dir = Path(dc.cache_dir) if dc.cache_dir else out_dir / "cache"
 
-    def caches(seqs: list[SequenceData], resamplings: int) -> list[Any]:
+    def caches(seqs: list[SequenceData], resamplings: int, dtype: str) -> list[Any]:
         return [
             build_scan_cache(
                 s.scan_paths,
@@ -432,33 +547,26 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
                 cache_dir,
                 name=s.name,
                 resamplings=resamplings,
+                dtype=dtype,
                 show_progress=show,
             )
             for s in seqs
         ]
 
+    def open_caches() -> tuple[list[Any], list[Any]]:
+        # Validation caches stay float32: validation sees exactly the runtime's input.
+        return (
+            caches(train_seqs, dc.cache_resamplings, dc.cache_dtype),
+            caches(val_seqs, 1, "float32"),
+        )
+
     # Rank 0 builds the caches; the others open them after the barrier.
     if ctx.main:
-        train_caches, val_caches = caches(train_seqs, dc.cache_resamplings), caches(val_seqs, 1)
+        train_caches, val_caches = open_caches()
     _barrier(ctx)
     if not ctx.main:
-        train_caches, val_caches = caches(train_seqs, dc.cache_resamplings), caches(val_seqs, 1)
-    dataset = TupleDataset(
-        train_seqs,
-        train_caches,
-        num_negatives=lc.num_negatives,
-        pool_negatives=lc.pool_negatives,
-        positive_radius_m=dc.positive_radius_m,
-        negative_radius_m=dc.negative_radius_m,
-        roi_frames=dc.roi_frames,
-        anchor_spacing_m=dc.anchor_spacing_m,
-        negative_rule=dc.negative_rule,
-        negative_sampling=dc.negative_sampling,
-        use_shipped_tuples=dc.use_shipped_tuples,
-        segment_labelling=dc.segment_labels,
-        cross_sequence_negatives=lc.cross_sequence_negatives,
-        seed=tc.seed,
-    )
+        train_caches, val_caches = open_caches()
+    dataset = build_tuple_dataset(config, train_seqs, train_caches)
     if mc.slc and dataset.num_classes < 1:
         raise ConfigError(
             "SLC needs segment labels but the training sequences have none; use --no-slc"
@@ -497,6 +605,9 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
         initial_recall = metrics.get("initial_val_recall_at_1")
         stale = int(metrics.get("epochs_without_improvement", 0))
         history = _read_history(out_dir, loaded.epoch)
+        _check_resume_order(loaded.resume_state, tc.seed, ctx.world, last_path)
+        if loaded.resume_state.get("rng"):
+            _restore_rng_state(loaded.resume_state["rng"], device)
         logger.info("resuming %s from epoch %d", out_dir, start_epoch)
     config_path = out_dir / CONFIG_NAME
     if ctx.main:
@@ -543,7 +654,7 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
             batches = _epoch_batches(sampler, tc.batch_tuples, tc.max_steps_per_epoch)
             for chunk in _progress(batches, show, f"epoch {epoch}"):
                 batch = dataset.make_batch(chunk, rng)
-                values = _train_step(
+                values = train_step(
                     net, batch, optimizer, scaler, config, device, amp_dtype, generator
                 )
                 if not math.isfinite(values[0]):
@@ -600,7 +711,13 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
                 }
                 if flags[1]:
                     save_checkpoint(best_path, **common)
-                save_checkpoint(last_path, optimizer_state=optimizer.state_dict(), **common)
+                resume_state = {"rng": _rng_state(device), "seed": tc.seed, "world": ctx.world}
+                save_checkpoint(
+                    last_path,
+                    optimizer_state=optimizer.state_dict(),
+                    resume_state=resume_state,
+                    **common,
+                )
                 _write_metrics(out_dir, history)
                 if writer is not None:
                     for key, value in row.items():

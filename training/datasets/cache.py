@@ -1,12 +1,17 @@
 """On-disk cache of preprocessed scans, so training epochs never re-read or re-sample raw scans.
 
-One float32 ``.npy`` per sequence, shape (N, R, num_points, 3): R resamplings of each scan made by
+One ``.npy`` per sequence, shape (N, R, num_points, 3): R resamplings of each scan made by
 the shared contract (:func:`pnpgap_infer.preprocess.preprocess_scan`), resampling ``r`` with seed
 ``preprocess.seed + r``. Resampling 0 is exactly what the runtime feeds the model, so validation
 sees deployment input; training picks a random resampling per scan and epoch (a cheap stand-in
 for the authors' fresh random subsampling). The file name carries a hash of the scan files
 (paths, sizes, mtimes) and the preprocessing, so a changed dataset or setting never reuses a
-stale cache. Files are written to a temp name and renamed, so an interrupted build leaves nothing.
+stale cache. Files are written to a temp name and published by
+:func:`pnpgap_infer.atomic.atomic_path`, so an interrupted build leaves nothing.
+
+Storage is float32 or float16 (``dtype``). float16 halves the file and the page cache a
+memory-mapped epoch reads (coordinates up to 64 m keep a step of 3 cm or finer, below the
+sensors' range noise); :meth:`ScanCache.take` always returns float32.
 """
 
 from __future__ import annotations
@@ -14,8 +19,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,16 +26,18 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from pnpgap_infer.atomic import publish_mode
+from pnpgap_infer.atomic import atomic_path
 from pnpgap_infer.contract import PreprocessConfig
 from pnpgap_infer.errors import DatasetError
 from pnpgap_infer.preprocess import preprocess_scan
+from pnpgap_infer.progress import track
 
-__all__ = ["CACHE_VERSION", "ScanCache", "build_scan_cache"]
+__all__ = ["CACHE_DTYPES", "CACHE_VERSION", "ScanCache", "build_scan_cache"]
 
 logger = logging.getLogger(__name__)
 
 CACHE_VERSION = 1
+CACHE_DTYPES: dict[str, type[np.floating]] = {"float32": np.float32, "float16": np.float16}
 ScanReader = Callable[[Path], npt.NDArray[np.float32]]
 
 
@@ -42,9 +47,17 @@ def _default_reader(path: Path) -> npt.NDArray[np.float32]:
     return read_scan(path)
 
 
-def _cache_key(scan_paths: Sequence[Path], preprocess: PreprocessConfig, resamplings: int) -> str:
+def _cache_key(
+    scan_paths: Sequence[Path], preprocess: PreprocessConfig, resamplings: int, dtype: str
+) -> str:
     digest = hashlib.sha256()
-    header = {"version": CACHE_VERSION, "preprocess": preprocess.to_dict(), "r": resamplings}
+    header: dict[str, object] = {
+        "version": CACHE_VERSION,
+        "preprocess": preprocess.to_dict(),
+        "r": resamplings,
+    }
+    if dtype != "float32":  # float32 keys stay those of earlier caches
+        header["dtype"] = dtype
     digest.update(json.dumps(header, sort_keys=True).encode())
     for path in scan_paths:
         try:
@@ -61,11 +74,11 @@ class ScanCache:
 
     Attributes:
         path: the ``.npy`` file.
-        points: (N, R, num_points, 3) float32 memmap.
+        points: (N, R, num_points, 3) float32 or float16 memmap.
     """
 
     path: Path
-    points: npt.NDArray[np.float32]
+    points: npt.NDArray[np.floating]
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -84,7 +97,7 @@ class ScanCache:
         """Scans ``scan_indices`` (B,) at resampling(s) ``resampling`` -> (B, num_points, 3)."""
         scans = np.asarray(scan_indices, dtype=np.int64)
         picks = np.broadcast_to(np.asarray(resampling, dtype=np.int64), scans.shape)
-        return np.ascontiguousarray(self.points[scans, picks], dtype=np.float32)
+        return self.points[scans, picks].astype(np.float32, copy=False)
 
 
 def build_scan_cache(
@@ -94,6 +107,7 @@ def build_scan_cache(
     *,
     name: str,
     resamplings: int = 1,
+    dtype: str = "float32",
     reader: ScanReader | None = None,
     show_progress: bool = False,
 ) -> ScanCache:
@@ -105,8 +119,9 @@ def build_scan_cache(
         cache_dir: folder for the cache files (created).
         name: readable part of the file name (the sequence name).
         resamplings: R random resamplings stored per scan (>= 1).
+        dtype: storage, "float32" or "float16".
         reader: scan reader (default :func:`pnpgap_infer.io.read_scan`).
-        show_progress: draw a tqdm bar while building.
+        show_progress: draw a progress bar while building.
 
     Returns:
         The opened cache.
@@ -116,36 +131,36 @@ def build_scan_cache(
     """
     if resamplings < 1:
         raise ValueError(f"resamplings must be >= 1, got {resamplings}")
+    if dtype not in CACHE_DTYPES:
+        raise ValueError(f"cache dtype {dtype!r} is not one of {', '.join(CACHE_DTYPES)}")
+    storage = CACHE_DTYPES[dtype]
     paths = [Path(p) for p in scan_paths]
     if not paths:
         raise DatasetError(f"sequence {name!r} has no scans to cache")
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
     safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
-    key = _cache_key(paths, preprocess, resamplings)
-    path = cache_dir / f"{safe_name}-{preprocess.num_points}p-r{resamplings}-{key}.npy"
+    key = _cache_key(paths, preprocess, resamplings, dtype)
+    tag = "" if dtype == "float32" else "-f16"
+    path = cache_dir / f"{safe_name}-{preprocess.num_points}p-r{resamplings}{tag}-{key}.npy"
+    expected = (len(paths), resamplings, preprocess.num_points, 3)
     if path.is_file():
         points = np.load(path, mmap_mode="r", allow_pickle=False)
-        expected = (len(paths), resamplings, preprocess.num_points, 3)
-        if points.shape == expected and points.dtype == np.float32:
+        if points.shape == expected and points.dtype == storage:
             logger.debug("using scan cache %s", path)
             return ScanCache(path, points)
-        logger.warning("%s: shape %s, expected %s; rebuilding", path, points.shape, expected)
-    read = reader or _default_reader
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=cache_dir)
-    os.close(fd)
-    try:
-        array = np.lib.format.open_memmap(
-            tmp_name,
-            mode="w+",
-            dtype=np.float32,
-            shape=(len(paths), resamplings, preprocess.num_points, 3),
+        logger.warning(
+            "%s: %s %s, expected %s %s; rebuilding",
+            path,
+            points.dtype,
+            points.shape,
+            np.dtype(storage),
+            expected,
         )
-        iterator: Sequence[Path] = paths
-        if show_progress:
-            from tqdm import tqdm
-
-            iterator = tqdm(paths, desc=f"caching {name}", unit="scan")
+    read = reader or _default_reader
+    with atomic_path(path, suffix=".npy") as temp:
+        array = np.lib.format.open_memmap(temp, mode="w+", dtype=storage, shape=expected)
+        iterator = track(paths, description=f"caching {name}", show_progress=show_progress)
         for index, scan_path in enumerate(iterator):
             raw = read(scan_path)
             for r in range(resamplings):
@@ -154,10 +169,5 @@ def build_scan_cache(
                 )
         array.flush()
         del array
-        publish_mode(tmp_name)
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
     logger.info("cached %d scans of %s (%d resamplings) in %s", len(paths), name, resamplings, path)
     return ScanCache(path, np.load(path, mmap_mode="r", allow_pickle=False))

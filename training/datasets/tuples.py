@@ -15,6 +15,8 @@ positives and ``pool_negatives`` of each tuple's own mined negatives. Every anch
 negatives every pool member that the mining rule allows for it (checked with
 :func:`pnpgap_infer.mining.is_negative_matrix`), always including its own sampled negatives.
 This makes each forward count on a CPU: a pool of ~40 scans gives every anchor ~30 negatives.
+With ``pool_negatives=0`` a tuple brings only its anchor and positive, and the other tuples'
+scans are its negatives (about 2 scans forwarded per tuple).
 """
 
 from __future__ import annotations
@@ -167,7 +169,9 @@ class TupleDataset(Dataset[int]):
         """Build the pool, masks and labels of one step; draws resamplings and negatives."""
         idx = np.asarray(tuple_indices, dtype=np.int64)
         own = self.negatives[idx]  # (T, m)
-        if self.pool_negatives is not None and self.pool_negatives < own.shape[1]:
+        if self.pool_negatives == 0:
+            own = own[:, :0]  # in-batch negatives only: the other tuples' anchors and positives
+        elif self.pool_negatives is not None and self.pool_negatives < own.shape[1]:
             picks = np.argsort(rng.random(own.shape), axis=1)[:, : self.pool_negatives]
             own = np.take_along_axis(own, picks, axis=1)
         anchors, positives = self.anchors[idx], self.positives[idx]
