@@ -5,22 +5,39 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
+from pnpgap.training.synth.presets import PRESETS
+from pnpgap.training.synth.sensors import SENSORS
+from pnpgap.training.synth.trajectory import ROUTES
 
 from pnpgap_infer.cli.app import app
 
+if TYPE_CHECKING:
+    from pnpgap.training.synth import SynthConfig
+
 logger = logging.getLogger(__name__)
 
-_PRESET_NAMES = ("orchard", "cherry", "strawberry-tunnel")  # kept equal to synth.PRESETS by a test
 
-
-def _check_preset(value: str) -> str:
-    if value not in _PRESET_NAMES:
-        raise typer.BadParameter(
-            f"unknown preset {value!r}; choose one of {', '.join(_PRESET_NAMES)}"
-        )
+def _check_name(value: str | None, kind: str, names: list[str]) -> str | None:
+    if value is not None and value not in names:
+        raise typer.BadParameter(f"unknown {kind} {value!r}; choose one of {', '.join(names)}")
     return value
+
+
+def _check_preset(value: str | None) -> str | None:
+    return _check_name(value, "preset", list(PRESETS))
+
+
+def _check_sensor(value: str) -> str:
+    checked = _check_name(value, "sensor", list(SENSORS))
+    assert checked is not None
+    return checked
+
+
+def _check_route(value: str | None) -> str | None:
+    return _check_name(value, "route", list(ROUTES))
 
 
 def _check_positive_int(value: int) -> int:
@@ -31,17 +48,37 @@ def _check_positive_int(value: int) -> int:
 
 @app.command()
 def synth(
-    out_dir: Path = typer.Argument(
-        ..., file_okay=False, dir_okay=True, help="Dataset root; one folder per sequence."
+    out_dir: Path | None = typer.Argument(
+        None,
+        file_okay=False,
+        dir_okay=True,
+        help="Dataset root; one folder per sequence (optional with --preview).",
     ),
-    preset: str = typer.Option(
-        "orchard", "--preset", callback=_check_preset, help="orchard | cherry | strawberry-tunnel."
+    preset: str | None = typer.Option(
+        None,
+        "--preset",
+        callback=_check_preset,
+        help=f"Field preset (default orchard; --preview: all): {' | '.join(PRESETS)}.",
+    ),
+    sensor: str = typer.Option(
+        "vlp-32c", "--sensor", callback=_check_sensor, help=f"LiDAR: {' | '.join(SENSORS)}."
+    ),
+    route: str | None = typer.Option(
+        None,
+        "--route",
+        callback=_check_route,
+        help=f"Robot route (default serpentine, drawn with --randomize): {' | '.join(ROUTES)}.",
+    ),
+    randomize: bool = typer.Option(
+        False,
+        "--randomize/--no-randomize",
+        help="Draw field, sensor mount/noise and route per seed around the preset.",
     ),
     rows: int = typer.Option(
         3, "--rows", callback=_check_positive_int, help="Driven rows (segments = rows + 2)."
     ),
     revisits: int = typer.Option(
-        3, "--revisits", callback=_check_positive_int, help="Times each row is driven."
+        3, "--revisits", callback=_check_positive_int, help="Passes over the field."
     ),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the first sequence."),
     scans_per_meter: float = typer.Option(
@@ -50,45 +87,90 @@ def synth(
     sequences: int = typer.Option(
         1, "--sequences", callback=_check_positive_int, help="Sequences with seeds S..S+K-1."
     ),
-    azimuth_steps: int = typer.Option(
-        1800, "--azimuth-steps", min=8, max=4000, help="Columns per sweep (1800 = VLP-32 at 10 Hz)."
+    azimuth_steps: int | None = typer.Option(
+        None,
+        "--azimuth-steps",
+        min=8,
+        max=4000,
+        help="Columns per sweep of a spinning sensor (default: its own, 1800 for the VLP-32C).",
+    ),
+    preview: Path | None = typer.Option(
+        None,
+        "--preview",
+        file_okay=False,
+        dir_okay=True,
+        help="Write <preset>.png per preset here: the field from above and one scan.",
     ),
     plot: bool = typer.Option(True, "--plot/--no-plot", help="Write trajectory.png per sequence."),
     as_json: bool = typer.Option(False, "--json", help="Print the summaries as JSON on stdout."),
 ) -> None:
-    """Generate synthetic orchard / polytunnel LiDAR sequences (HORTO-3DLM layout).
+    """Generate synthetic orchard / vineyard / strawberry LiDAR sequences (HORTO-3DLM layout).
 
-    Each sequence goes to OUT_DIR/<preset>-s<seed>/extracted/ with point_cloud/*.bin,
-    positions.txt, point_row_labels.pkl and both ground-truth pickles.
+    Each sequence goes to OUT_DIR/<preset>-s<seed>[-<sensor>][-r]/extracted/ with
+    point_cloud/*.bin, positions.txt, point_row_labels.pkl and both ground-truth pickles.
 
     Examples:
 
         pnpgap synth data/synth
 
-        pnpgap synth data/synth --preset strawberry-tunnel --rows 4 --sequences 3
+        pnpgap synth data/synth --preset vineyard --sensor os1-128 --randomize --sequences 4
+
+        pnpgap synth --preview docs/img/synth
 
         pnpgap synth /tmp/ci --rows 2 --revisits 2 --azimuth-steps 360 --json
     """
-    from pnpgap.training.sequences import load_sequence
-    from pnpgap.training.synth import (
-        SynthConfig,
-        generate_sequences,
-        plot_trajectory,
-        summary_table,
-    )
+    from pnpgap.training.synth import SynthConfig
     from rich.console import Console
 
+    if out_dir is None and preview is None:
+        raise typer.BadParameter("give OUT_DIR, --preview DIR, or both", param_hint="OUT_DIR")
+    previews: dict[str, str] = {}
+    if preview is not None:
+        from pnpgap.training.synth.preview import preview_config, write_preview
+
+        for name in [preset] if preset is not None else list(PRESETS):
+            config = preview_config(name, sensor, seed=seed, randomize=randomize)
+            try:
+                written = write_preview(config, preview / f"{name}.png")
+            except ImportError as err:
+                raise typer.BadParameter(str(err), param_hint="--preview") from err
+            previews[name] = str(written)
+            if not as_json:
+                Console().print(f"{name}: preview {written}")
+    if out_dir is None:
+        if as_json:
+            typer.echo(json.dumps({"previews": previews}, indent=2))
+        return
     try:
         config = SynthConfig(
-            preset=preset,
+            preset=preset or "orchard",
             rows=rows,
             revisits=revisits,
             seed=seed,
             scans_per_meter=scans_per_meter,
             azimuth_steps=azimuth_steps,
+            sensor=sensor,
+            route=route,
+            randomize=randomize,
         )
     except ValueError as err:
         raise typer.BadParameter(str(err)) from err
+    _generate(out_dir, config, sequences, plot=plot, as_json=as_json, previews=previews)
+
+
+def _generate(
+    out_dir: Path,
+    config: SynthConfig,
+    sequences: int,
+    *,
+    plot: bool,
+    as_json: bool,
+    previews: dict[str, str],
+) -> None:
+    from pnpgap.training.sequences import load_sequence
+    from pnpgap.training.synth import generate_sequences, plot_trajectory, summary_table
+    from rich.console import Console
+
     summaries = generate_sequences(out_dir, config, sequences, show_progress=not as_json)
     plots: dict[str, str] = {}
     if plot:
@@ -108,7 +190,10 @@ def synth(
             plots[summary.name] = str(written)
     if as_json:
         records = [dict(s.to_dict(), plot=plots.get(s.name)) for s in summaries]
-        typer.echo(json.dumps(records, indent=2))
+        if previews:
+            typer.echo(json.dumps({"sequences": records, "previews": previews}, indent=2))
+        else:
+            typer.echo(json.dumps(records, indent=2))
         return
     console = Console()
     console.print(summary_table(summaries))

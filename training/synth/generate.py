@@ -34,28 +34,34 @@ from pnpgap.training.layout import (
 )
 from pnpgap.training.sequences import SYNTH_INFO_FILE
 from pnpgap.training.synth.lidar import LidarModel, simulate_scan
-from pnpgap.training.synth.presets import PRESETS
+from pnpgap.training.synth.presets import PRESETS, FieldPreset, SynthError
+from pnpgap.training.synth.randomize import randomize_field, randomize_route, randomize_sensor
 from pnpgap.training.synth.report import count_revisit_pairs
 from pnpgap.training.synth.segments import segment_names, segment_rectangles
-from pnpgap.training.synth.trajectory import plan_trajectory
-from pnpgap.training.synth.world import build_world
+from pnpgap.training.synth.sensors import SENSORS
+from pnpgap.training.synth.trajectory import ROUTES, Trajectory, plan_trajectory
+from pnpgap.training.synth.world import World, build_world
 
 from pnpgap_infer.atomic import write_bytes_atomic
 from pnpgap_infer.progress import track
 
 __all__ = [
     "GENERATOR_VERSION",
+    "FieldSetup",
     "SynthConfig",
     "SynthSummary",
     "generate_sequence",
     "generate_sequences",
+    "plan_field",
 ]
 
 logger = logging.getLogger(__name__)
 
-#: Bumped whenever the same config would give different files.
-GENERATOR_VERSION = 1
-_WORLD, _TRAJECTORY, _NOISE, _SCAN = 1, 2, 3, 4  # independent random streams
+#: Bumped whenever the same config would give different files. Version 2 writes the sensor,
+#: route and drawn field into synth_info.json; the scans and poses of version-1 configs (the
+#: three original presets, VLP-32C, serpentine, no randomisation) are unchanged.
+GENERATOR_VERSION = 2
+_WORLD, _TRAJECTORY, _NOISE, _SCAN, _RANDOM = 1, 2, 3, 4, 5  # independent random streams
 
 
 @dataclass(frozen=True)
@@ -65,6 +71,12 @@ class SynthConfig:
     ``eval_window_m`` and ``train_roi_m`` are converted to frames with ``scans_per_meter``: the real
     data's 600-frame eval window and 100-frame positive exclusion (at ~15 scans/m) would swallow a
     whole short synthetic sequence, so the synthetic ones keep the same idea at their own scan rate.
+
+    ``sensor`` names a :data:`~pnpgap.training.synth.sensors.SENSORS` entry; ``azimuth_steps``
+    ``None`` keeps its native columns per sweep (spinning units only). ``route`` names a
+    :data:`~pnpgap.training.synth.trajectory.ROUTES` entry (``None``: serpentine, or drawn when
+    randomising). ``randomize`` draws the field, the sensor mount and noise and the route per seed
+    around the named preset and sensor (domain randomisation).
     """
 
     preset: str = "orchard"
@@ -72,7 +84,7 @@ class SynthConfig:
     revisits: int = 3
     seed: int = 0
     scans_per_meter: float = 1.0
-    azimuth_steps: int = 1800
+    azimuth_steps: int | None = None
     position_noise_m: float = 0.02
     eval_window_m: float = 30.0
     eval_radius_m: float = 10.0
@@ -81,10 +93,17 @@ class SynthConfig:
     negative_radius_m: float = 10.0
     anchor_spacing_m: float = 0.5
     num_negatives: int = 20
+    sensor: str = "vlp-32c"
+    route: str | None = None
+    randomize: bool = False
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}; valid: {', '.join(PRESETS)}")
+            raise SynthError(f"unknown preset {self.preset!r}; valid: {', '.join(PRESETS)}")
+        if self.sensor not in SENSORS:
+            raise SynthError(f"unknown sensor {self.sensor!r}; valid: {', '.join(SENSORS)}")
+        if self.route is not None and self.route not in ROUTES:
+            raise SynthError(f"unknown route {self.route!r}; valid: {', '.join(ROUTES)}")
         if not 1 <= self.rows <= 12:
             raise ValueError(f"rows must be in [1, 12], got {self.rows}")
         if not 1 <= self.revisits <= 20:
@@ -93,7 +112,7 @@ class SynthConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if not 0.05 <= self.scans_per_meter <= 20:
             raise ValueError(f"scans_per_meter must be in [0.05, 20], got {self.scans_per_meter}")
-        if not 8 <= self.azimuth_steps <= 4000:
+        if self.azimuth_steps is not None and not 8 <= self.azimuth_steps <= 4000:
             raise ValueError(f"azimuth_steps must be in [8, 4000], got {self.azimuth_steps}")
         for name in ("position_noise_m", "eval_window_m", "train_roi_m", "anchor_spacing_m"):
             if getattr(self, name) < 0:
@@ -116,8 +135,58 @@ class SynthConfig:
 
     @property
     def default_name(self) -> str:
-        """Folder name used by the CLI: ``<preset>-s<seed>``."""
-        return f"{self.preset}-s{self.seed}"
+        """Folder name used by the CLI: ``<preset>-s<seed>``, plus ``-<sensor>`` for sensors
+        other than the VLP-32C and ``-r`` when randomised (old names stay valid)."""
+        name = f"{self.preset}-s{self.seed}"
+        if self.sensor != "vlp-32c":
+            name += f"-{self.sensor}"
+        return name + ("-r" if self.randomize else "")
+
+
+@dataclass(frozen=True)
+class FieldSetup:
+    """Everything drawn for one sequence before the scans: field, sensor, route, poses."""
+
+    preset: FieldPreset
+    world: World
+    lidar: LidarModel
+    route: str
+    trajectory: Trajectory
+
+
+def plan_field(config: SynthConfig) -> FieldSetup:
+    """Draw the field, the sensor and the route of ``config`` and plan the poses.
+
+    Terrain slope tilts the robot: its pitch and roll follow the ground plane under it, on top
+    of the small random bumps.
+    """
+    preset = PRESETS[config.preset]
+    lidar = SENSORS[config.sensor].lidar(config.azimuth_steps)
+    route = config.route or "serpentine"
+    if config.randomize:
+        draws = np.random.default_rng([config.seed, _RANDOM])
+        preset = randomize_field(preset, draws)
+        lidar = randomize_sensor(lidar, preset, draws)
+        route = config.route or randomize_route(draws)
+    world = build_world(preset, config.rows, np.random.default_rng([config.seed, _WORLD]))
+    trajectory = plan_trajectory(
+        world,
+        config.revisits,
+        config.scans_per_meter,
+        np.random.default_rng([config.seed, _TRAJECTORY]),
+        route=route,
+    )
+    slope_x, slope_y = (float(v) for v in world.slope)
+    if slope_x or slope_y:
+        cos, sin = np.cos(trajectory.yaw), np.sin(trajectory.yaw)
+        ahead = slope_x * cos + slope_y * sin  # gradient along the heading
+        left = -slope_x * sin + slope_y * cos
+        trajectory = replace(
+            trajectory,
+            pitch=trajectory.pitch - np.arctan(ahead),  # nose up when climbing
+            roll=trajectory.roll + np.arctan(left),
+        )
+    return FieldSetup(preset, world, lidar, route, trajectory)
 
 
 @dataclass(frozen=True)
@@ -206,15 +275,8 @@ def generate_sequence(
     started = time.perf_counter()
     out_dir = Path(out_dir)
     root = out_dir / EXTRACTED_DIR
-    world = build_world(
-        PRESETS[config.preset], config.rows, np.random.default_rng([config.seed, _WORLD])
-    )
-    trajectory = plan_trajectory(
-        world,
-        config.revisits,
-        config.scans_per_meter,
-        np.random.default_rng([config.seed, _TRAJECTORY]),
-    )
+    setup = plan_field(config)
+    world, trajectory, lidar = setup.world, setup.trajectory, setup.lidar
     noise_rng = np.random.default_rng([config.seed, _NOISE])
     ground = world.ground_height(trajectory.xy[:, 0], trajectory.xy[:, 1])
     true_positions = np.column_stack([trajectory.xy, ground])
@@ -225,7 +287,6 @@ def generate_sequence(
     rectangles = segment_rectangles(world)
     segments = segment_labels_from_rectangles(positions, rectangles)
 
-    lidar = LidarModel(azimuth_steps=config.azimuth_steps)
     scan_dir = root / POINT_CLOUD_DIR
     _clear_old_scans(scan_dir)
     scan_dir.mkdir(parents=True, exist_ok=True)
@@ -247,6 +308,7 @@ def generate_sequence(
             rng,
             roll=float(trajectory.roll[index]),
             pitch=float(trajectory.pitch[index]),
+            frame_index=int(trajectory.frame_index[index]),
         )
         write_scan_bin(scan_dir / scan_file_name(index), points)
         total_points += len(points)
@@ -272,6 +334,9 @@ def generate_sequence(
         "segment_names": names,
         "segment_rectangles": [[round(float(v), 4) for v in rect] for rect in rectangles],
         "lidar": asdict(lidar),
+        "route": setup.route,
+        "field": asdict(setup.preset),
+        "slope": [round(float(v), 6) for v in world.slope],
     }
     text = json.dumps(info, indent=1, sort_keys=True) + "\n"
     write_bytes_atomic(root / SYNTH_INFO_FILE, text.encode("utf-8"))

@@ -532,6 +532,8 @@ def build_world(preset: FieldPreset, rows: int, rng: np.random.Generator) -> Wor
         span = preset.lines_per_span
         leg = 0.45 if preset.kind == "tunnel" else 0.55
         legs = lines[::span] + leg
+        if (len(lines) - 1) % span:  # the last span may hold fewer lines; cover them all
+            legs = np.append(legs, lines[-1] + leg)
         if preset.kind == "beds":
             for y in legs:
                 _add_hoops(
@@ -549,7 +551,7 @@ def build_world(preset: FieldPreset, rows: int, rng: np.random.Generator) -> Wor
                     -0.3,
                     length + 0.3,
                     centre,
-                    float(slope[1] * centre),
+                    float(slope[1] * centre) + 0.0,  # + 0.0: no negative zero
                     half_width,
                     preset.tunnel_height_m,
                 )
