@@ -16,7 +16,22 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-from pnpgap.training.evaluation.protocol import RetrievalResult, evaluate_place_recognition
+from pnpgap.training.evaluation.baselines import ScanContextMethod
+from pnpgap.training.evaluation.precision_recall import (
+    PrecisionRecall,
+    Top1Matches,
+    descriptor_top1,
+    every_scan_queries,
+    label_top1,
+    precision_recall,
+)
+from pnpgap.training.evaluation.protocol import (
+    RetrievalResult,
+    evaluate_place_recognition,
+    evaluate_ranked_lists,
+    ranking_depth,
+)
+from pnpgap.training.ground_truth import EvalGroundTruth
 from pnpgap.training.mining import select_eval_queries
 from pnpgap.training.sequences import load_sequence
 from pnpgap.training.synth.generate import SynthConfig, generate_sequence
@@ -26,12 +41,35 @@ from pnpgap_infer.preprocess import preprocess_scan
 from pnpgap_infer.progress import track
 from pnpgap_infer.recognizer import PlaceRecognizer
 
-__all__ = ["DemoResult", "run_demo"]
+__all__ = ["BaselineScore", "DemoResult", "run_demo"]
 
 logger = logging.getLogger(__name__)
 
 #: Seed of the demo field: never used for the default model's training or validation data.
 DEMO_SEED = 2026
+
+
+@dataclass(frozen=True)
+class BaselineScore:
+    """A baseline scored on the demo field by the same protocol and precision-recall.
+
+    Attributes:
+        result: the recall protocol's figures.
+        pr: precision-recall over every scan.
+        ms_per_query: describing one scan plus searching (median-free mean, ms).
+    """
+
+    result: RetrievalResult
+    pr: PrecisionRecall
+    ms_per_query: float
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-ready summary (no curves)."""
+        return {
+            "recall": self.result.to_dict(include_matches=False),
+            "precision_recall": self.pr.to_dict(include_curve=False),
+            "ms_per_query": self.ms_per_query,
+        }
 
 
 @dataclass(frozen=True)
@@ -43,6 +81,9 @@ class DemoResult:
         read_ms, preprocess_ms, descriptor_ms, query_ms: median per-scan latencies.
         online_top1_agreement: fraction of queries whose online database top-1 equals the
             protocol's exhaustive top-1 (1.0 expected: same maths, two code paths).
+        precision_recall: the model's loop-closure precision-recall over every scan.
+        top1: every scan's labelled top-1 (for the similarity histogram).
+        baselines: name -> the same figures for Scan Context (prefilter and exhaustive).
         files: name -> written path (sequence, database, figures).
     """
 
@@ -56,6 +97,9 @@ class DemoResult:
     query_ms: float
     online_top1_agreement: float
     model_path: Path
+    precision_recall: PrecisionRecall | None = None
+    top1: Top1Matches | None = None
+    baselines: dict[str, BaselineScore] = field(default_factory=dict)
     files: dict[str, Path] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, object]:
@@ -72,6 +116,12 @@ class DemoResult:
                 "query": self.query_ms,
             },
             "online_top1_agreement": self.online_top1_agreement,
+            "precision_recall": (
+                None
+                if self.precision_recall is None
+                else self.precision_recall.to_dict(include_curve=False)
+            ),
+            "baselines": {name: score.to_dict() for name, score in self.baselines.items()},
             "model": str(self.model_path),
             "files": {name: str(path) for name, path in self.files.items()},
         }
@@ -92,6 +142,7 @@ def run_demo(
     model: str | Path | None = None,
     threads: int | None = None,
     plots: bool = True,
+    baselines: bool = True,
     show_progress: bool = True,
 ) -> DemoResult:
     """Generate a field, build its map database online, score loop closures, draw figures.
@@ -102,7 +153,9 @@ def run_demo(
             ``pnpgap synth``; fewer azimuth steps make a quick, coarser field).
         model: an exported ``model.onnx``; ``None`` uses the shipped default model.
         threads: onnxruntime intra-op threads.
-        plots: write the trajectory and recall@k PNGs (needs matplotlib).
+        plots: write the trajectory, recall@k, precision-recall and similarity PNGs (needs
+            matplotlib).
+        baselines: also score Scan Context (ring-key prefilter and exhaustive) on the field.
         show_progress: progress bars on stderr.
 
     Returns:
@@ -129,6 +182,9 @@ def run_demo(
     descriptors = np.empty((len(sequence), recognizer.descriptor_dim), dtype=np.float32)
     online_top1: dict[int, int] = {}
     timings: dict[str, list[float]] = {"read": [], "preprocess": [], "descriptor": [], "query": []}
+    contexts = [ScanContextMethod(), ScanContextMethod(candidates=None)] if baselines else []
+    for method in contexts:
+        method.start(len(sequence), sequence.positions, window)
     scans = track(
         enumerate(sequence.scan_paths),
         description="map + loop closure",
@@ -147,6 +203,8 @@ def run_demo(
         timings["preprocess"].append(t2 - t1)
         timings["descriptor"].append(t3 - t2)
         descriptors[i] = descriptor
+        for method in contexts:
+            method.observe(i, points)
         if is_query[i]:
             t4 = time.perf_counter()
             matches = recognizer.query(descriptor, k=1, exclude_recent=window)
@@ -165,9 +223,26 @@ def run_demo(
         descriptors, sequence.positions, sequence.segments, queries, window_frames=window
     )
     agreement = _top1_agreement(result, online_top1)
+    every_scan = every_scan_queries(len(sequence), window)
+    top1_rows, top1_scores = descriptor_top1(descriptors, every_scan, window_frames=window)
+    top1 = label_top1(
+        sequence.positions,
+        sequence.segments,
+        every_scan,
+        top1_rows,
+        top1_scores,
+        window_frames=window,
+        radius_m=config.eval_radius_m,
+    )
+    model_pr = precision_recall(top1)
+    scores = {
+        method.name: _score_baseline(method, sequence.positions, sequence.segments, queries)
+        for method in contexts
+    }
     files: dict[str, Path] = {"sequence": sequence_dir, "database": database_path}
     if plots:
         files.update(_draw(out_dir, sequence.positions, sequence.segments, result))
+        files.update(_draw_precision(out_dir, model_pr, top1, scores))
     return DemoResult(
         result=result,
         num_scans=len(sequence),
@@ -179,8 +254,30 @@ def run_demo(
         query_ms=_median_ms(timings["query"]),
         online_top1_agreement=agreement,
         model_path=recognizer.model.model_path,
+        precision_recall=model_pr,
+        top1=top1,
+        baselines=scores,
         files=files,
     )
+
+
+def _score_baseline(
+    method: ScanContextMethod,
+    positions: npt.NDArray[np.float64],
+    segments: npt.NDArray[np.int32],
+    queries: EvalGroundTruth,
+) -> BaselineScore:
+    """The protocol and precision-recall for one baseline that has observed the field."""
+    window = method.window_frames
+    every_scan = every_scan_queries(len(positions), window)
+    ranked, scores = method.ranked(every_scan, ranking_depth(len(positions), 25))
+    result = evaluate_ranked_lists(
+        every_scan, ranked, positions, segments, queries, window_frames=window
+    )
+    top1 = label_top1(
+        positions, segments, every_scan, ranked[:, 0], scores[:, 0], window_frames=window
+    )
+    return BaselineScore(result, precision_recall(top1), method.timing()["ms_per_query"])
 
 
 def _top1_agreement(result: RetrievalResult, online_top1: dict[int, int]) -> float:
@@ -212,5 +309,24 @@ def _draw(
         ),
         "recall_png": plot_recall_curves(
             {"default model": result}, out_dir / "recall_at_k.png", title="Demo field: Recall@k"
+        ),
+    }
+
+
+def _draw_precision(
+    out_dir: Path,
+    model_pr: PrecisionRecall,
+    top1: Top1Matches,
+    baselines: dict[str, BaselineScore],
+) -> dict[str, Path]:
+    from pnpgap.training.evaluation.plots import plot_precision_recall, plot_score_histogram
+
+    curves = {"default model": model_pr, **{name: s.pr for name, s in baselines.items()}}
+    return {
+        "precision_recall_png": plot_precision_recall(
+            curves, out_dir / "precision_recall.png", title="Demo field: loop-closure PR"
+        ),
+        "similarity_png": plot_score_histogram(
+            top1, out_dir / "similarity_histogram.png", title="Demo field: top-1 similarity"
         ),
     }

@@ -11,12 +11,13 @@ from rich.table import Table
 
 from pnpgap_infer.cli.app import app
 
-_PRESETS = ("orchard", "cherry", "strawberry-tunnel")
-
 
 def _check_preset(value: str) -> str:
-    if value not in _PRESETS:
-        raise typer.BadParameter(f"unknown preset {value!r}; choose one of {', '.join(_PRESETS)}")
+    # The synth presets dict is the one list of field types (numpy-only import).
+    from pnpgap.training.synth import PRESETS
+
+    if value not in PRESETS:
+        raise typer.BadParameter(f"unknown preset {value!r}; choose one of {', '.join(PRESETS)}")
     return value
 
 
@@ -37,6 +38,9 @@ def demo(
     ),
     threads: int | None = typer.Option(None, "--threads", min=1, help="onnxruntime threads."),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Write the PNG figures."),
+    baselines: bool = typer.Option(
+        True, "--baselines/--no-baselines", help="Also score Scan Context on the field."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON on stdout."),
 ) -> None:
     """Synthesise a field, build its map database, run loop closures, print recall and latency.
@@ -62,6 +66,7 @@ def demo(
         model=model,
         threads=threads,
         plots=plots,
+        baselines=baselines,
         show_progress=not as_json,
     )
     if as_json:
@@ -89,6 +94,24 @@ def demo(
         )
     )
     console.print(latency)
+    closures = Table(title="Loop-closure decision (every scan; R@1 on the revisit queries)")
+    for column in ("method", "R@1 %", "F1max", "R@95%P %", "R@100%P %", "ms/query"):
+        closures.add_column(column, justify="left" if column == "method" else "right")
+    model_ms = outcome.preprocess_ms + outcome.descriptor_ms + outcome.query_ms
+    rows = [("default model", outcome.result, outcome.precision_recall, model_ms)]
+    rows += [(n, s.result, s.pr, s.ms_per_query) for n, s in outcome.baselines.items()]
+    for name, result, pr, ms in rows:
+        if pr is None:
+            continue
+        closures.add_row(
+            name,
+            f"{100 * result.recall_at_1:.1f}",
+            f"{pr.f1_max:.3f}",
+            f"{100 * pr.recall_at_precision[0.95]:.1f}",
+            f"{100 * pr.recall_at_precision[1.0]:.1f}",
+            "-" if ms != ms else f"{ms:.2f}",
+        )
+    console.print(closures)
     console.print(
         f"online database top-1 agrees with the exhaustive protocol on "
         f"{100 * outcome.online_top1_agreement:.1f}% of queries"
