@@ -1,8 +1,9 @@
 """Place-recognition evaluation: the paper's protocol, sequence runs, result tables and plots.
 
 Numpy only. Baselines (``baselines``, ``baselines_eval``, ``baselines_mapclosures``) are
-imported from their modules, so this package does not load Scan Context or MapClosures. ``plots`` imports matplotlib inside its functions and ``runner`` imports
-onnxruntime only when an ONNX model is loaded, so importing this package stays light.
+imported from their modules, so this package does not load Scan Context or MapClosures.
+``plots`` imports matplotlib inside its functions and ``runner`` imports onnxruntime only when
+an ONNX model is loaded, so importing this package stays light.
 """
 
 from __future__ import annotations
