@@ -43,6 +43,7 @@ DEVICES = ("cpu", "cuda", "auto")
 NEGATIVE_RULES = ("paper", "authors")
 NEGATIVE_SAMPLINGS = ("random", "authors")
 CACHE_DTYPES = ("float32", "float16")
+OPTIMIZER_IMPLS = ("default", "fused")
 
 
 class ConfigError(PnpgapError):
@@ -194,6 +195,10 @@ class TrainConfig:
     amp: bool = True  # mixed precision, CUDA only
     seed: int = 0
     threads: int | None = None  # torch intra-op threads; None leaves torch's default
+    # AdamW kernel: "default" (torch's choice: a per-parameter loop on CPU, foreach on CUDA) or
+    # "fused" (one kernel over all parameters: the same update up to float rounding, about 5x
+    # faster per step on a CPU).
+    optimizer_impl: str = "default"
     out_dir: str = "runs/train"
     tensorboard: bool = False
     # Eval database excludes the last W frames; None: the sequence's own W (synthetic sequences
@@ -223,6 +228,7 @@ class TrainConfig:
         if self.threads is not None:
             _check_min("train.threads", self.threads, 1)
         _check_choice("train.device", self.device, DEVICES)
+        _check_choice("train.optimizer_impl", self.optimizer_impl, OPTIMIZER_IMPLS)
         _check_choice("train.select_on", self.select_on, SELECT_ON)
 
 
@@ -276,6 +282,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "patience": 8,
             "device": "cpu",
             "threads": 2,
+            "optimizer_impl": "fused",
             "max_steps_per_epoch": 20,  # 320 tuples per epoch, as before
         },
     },
@@ -297,7 +304,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
-# The cpu-small preset's earlier values (per-tuple negatives, float32 cache, shuffled points), as
+# The cpu-small preset's earlier values (per-tuple negatives, float32 cache, shuffled points,
+# torch's default AdamW kernel), as
 # overrides on top of it: the "before" side of `pnpgap bench train`.
 CPU_SMALL_BEFORE: tuple[str, ...] = (
     "data.cache_dtype=float32",
@@ -305,6 +313,7 @@ CPU_SMALL_BEFORE: tuple[str, ...] = (
     "loss.pool_negatives=3",
     "train.batch_tuples=8",
     "train.max_steps_per_epoch=40",
+    "train.optimizer_impl=default",
 )
 
 

@@ -56,6 +56,7 @@ from .models.place_model import PlaceModel
 __all__ = [
     "PHASES",
     "TrainResult",
+    "build_optimizer",
     "build_tuple_dataset",
     "embed_scans",
     "setup_distributed",
@@ -435,6 +436,17 @@ def build_tuple_dataset(
     )
 
 
+def build_optimizer(model: nn.Module, config: ExperimentConfig) -> torch.optim.Optimizer:
+    """AdamW over every parameter (paper: lr 1e-4, weight decay 5e-4) with the configured kernel."""
+    tc = config.train
+    return torch.optim.AdamW(
+        model.parameters(),
+        lr=tc.lr,
+        weight_decay=tc.weight_decay,
+        fused=True if tc.optimizer_impl == "fused" else None,
+    )
+
+
 def _rng_state(device: torch.device) -> dict[str, Any]:
     """The global RNG states of torch (CPU and CUDA), numpy and python, checkpoint-safe."""
     _, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)  # type: ignore[misc]
@@ -576,7 +588,7 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
     model: PlaceModel = build_place_model(
         mc.kind, mc.descriptor_hparams(), dataset.num_classes, slc=mc.slc, slc_hidden=mc.slc_hidden
     ).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    optimizer = build_optimizer(model, config)
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
     start_epoch, history = 0, []

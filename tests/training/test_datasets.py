@@ -138,3 +138,42 @@ def test_rotation_and_shuffle() -> None:
         (0, -1),
     }
     assert math.isclose(float(angle_check[:, 0, 0].eq(-1).float().mean()), 0.4, abs_tol=0.15)
+
+
+def test_float16_cache_is_a_separate_smaller_file(
+    tiny_sequences: dict[str, Path], tmp_path: Path
+) -> None:
+    seq = load_sequence(tiny_sequences["val"])
+    full = build_scan_cache(seq.scan_paths[:6], PRE, tmp_path, name=seq.name, resamplings=2)
+    half = build_scan_cache(
+        seq.scan_paths[:6], PRE, tmp_path, name=seq.name, resamplings=2, dtype="float16"
+    )
+    assert half.path != full.path and half.points.dtype == np.float16
+    assert half.path.stat().st_size < 0.6 * full.path.stat().st_size
+    taken = half.take([1, 4], [0, 1])
+    assert taken.dtype == np.float32 and taken.flags.c_contiguous
+    # float16 keeps 11 significant bits: within 2**-10 of each coordinate (and 1 mm near 0).
+    reference = full.take([1, 4], [0, 1])
+    np.testing.assert_allclose(taken, reference, rtol=2**-10, atol=1e-3)
+    again = build_scan_cache(
+        seq.scan_paths[:6], PRE, tmp_path, name=seq.name, resamplings=2, dtype="float16"
+    )
+    assert again.path == half.path
+    with pytest.raises(ValueError, match="float32, float16"):
+        build_scan_cache(seq.scan_paths[:6], PRE, tmp_path, name=seq.name, dtype="int8")
+
+
+def test_in_batch_negatives_only(tiny_sequences: dict[str, Path], tmp_path: Path) -> None:
+    seq = load_sequence(tiny_sequences["train"])
+    cache = build_scan_cache(seq.scan_paths, PRE, tmp_path, name=seq.name)
+    data = TupleDataset([seq], [cache], num_negatives=6, pool_negatives=0, roi_frames=5, seed=3)
+    picks = list(range(0, min(len(data), 40), 4))
+    batch = data.make_batch(picks, np.random.default_rng(0))
+    # The pool is the anchors and positives only; every other pool scan the mining rule allows
+    # is a negative of each anchor.
+    expected = np.unique(np.concatenate([data.anchors[picks], data.positives[picks]]))
+    assert batch.scan_ids.tolist() == expected.tolist()
+    rule = is_negative_matrix(seq.positions, seq.segments, data.anchors[picks], batch.scan_ids)
+    rule[np.arange(len(picks)), batch.positives] = False
+    np.testing.assert_array_equal(batch.negative_mask, rule)
+    assert batch.negative_mask.any(axis=1).mean() > 0.5
