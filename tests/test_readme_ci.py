@@ -38,3 +38,33 @@ def test_quick_start_extras_exist() -> None:
         for group in re.findall(r"\.\[([a-z,]+)\]", command):
             for extra in group.split(","):
                 assert extra in extras, f"README names unknown extra {extra!r}"
+
+
+def _installing_section() -> str:
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    return readme.split("## Installing", 1)[1].split("\n## ", 1)[0]
+
+
+def test_gpu_route_installs_the_runtime_dependencies_with_onnxruntime_gpu() -> None:
+    """The --no-deps GPU command lists exactly the base dependencies, onnxruntime swapped."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    expected = [
+        dep.replace("onnxruntime", "onnxruntime-gpu") if dep.startswith("onnxruntime") else dep
+        for dep in project["dependencies"]
+    ]
+    routes = re.findall(r"`pip install --no-deps \. && pip install ([^`]+)`", _installing_section())
+    assert len(routes) == 1, routes
+    assert sorted(re.findall(r"'([^']+)'", routes[0])) == sorted(expected)
+
+
+def test_torch_commands_use_the_cpu_index_pinned_to_cpu() -> None:
+    """Every torch install the README and CI show is the +cpu build from PyTorch's CPU index."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8") + (ROOT / ".ci" / "run").read_text(
+        encoding="utf-8"
+    )
+    cpu = "--extra-index-url https://download.pytorch.org/whl/cpu 'torch==2.13.0+cpu'"
+    assert cpu in text
+    assert "pip install torch==2.13.0 &&" not in text
+    assert (
+        "pnpgap[" not in (ROOT / "README.md").read_text(encoding="utf-8").split("## Installing")[1]
+    )
