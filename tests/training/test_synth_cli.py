@@ -6,9 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
-from pnpgap.training.cli.synth import _PRESET_NAMES
 from pnpgap.training.sequences import list_sequences, load_sequence
-from pnpgap.training.synth import PRESETS
+from pnpgap.training.synth import PRESETS, ROUTES, SENSORS
 from typer.testing import CliRunner
 
 from pnpgap_infer.cli import app
@@ -16,8 +15,36 @@ from pnpgap_infer.cli import app
 TINY = ["--rows", "1", "--revisits", "1", "--azimuth-steps", "32"]
 
 
-def test_preset_names_match_library() -> None:
-    assert tuple(PRESETS) == _PRESET_NAMES
+def test_help_lists_every_preset_sensor_and_route() -> None:
+    result = CliRunner().invoke(app, ["synth", "--help"], env={"COLUMNS": "400"})
+    assert result.exit_code == 0
+    for name in [*PRESETS, *SENSORS, *ROUTES]:
+        assert name in result.output, name
+
+
+def test_sensor_route_and_randomize_reach_the_sequence(tmp_path: Path) -> None:
+    args = ["synth", str(tmp_path), *TINY, "--sensor", "vlp-16", "--route", "skip-row"]
+    result = CliRunner().invoke(app, [*args, "--randomize", "--json", "--no-plot"])
+    assert result.exit_code == 0, result.output
+    (record,) = json.loads(result.stdout)
+    assert record["name"] == "orchard-s0-vlp-16-r"
+    info = json.loads((tmp_path / record["name"] / "extracted" / "synth_info.json").read_text())
+    assert info["route"] == "skip-row" and len(info["lidar"]["elevations_deg"]) == 16
+    assert info["lidar"]["azimuth_steps"] == 32 and info["config"]["randomize"] is True
+    assert info["field"]["name"] == "orchard"
+
+
+def test_preview_writes_one_png_per_preset(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    result = CliRunner().invoke(
+        app, ["synth", "--preview", str(tmp_path), "--preset", "vineyard", "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    png = tmp_path / "vineyard.png"
+    assert json.loads(result.stdout) == {"previews": {"vineyard": str(png)}}
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert 10_000 < png.stat().st_size < 150_000
+    assert not list(tmp_path.glob(".*"))  # no temporary file left behind
 
 
 def test_several_sequences_as_json(tmp_path: Path) -> None:
@@ -48,7 +75,9 @@ def test_table_and_trajectory_png(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--preset", "vineyard"], "unknown preset 'vineyard'"),
+        (["--preset", "banana"], "unknown preset 'banana'"),
+        (["--sensor", "lidar-x"], "unknown sensor 'lidar-x'"),
+        (["--route", "zigzag"], "unknown route 'zigzag'"),
         (["--rows", "0"], "must be >= 1"),
         (["--scans-per-meter", "0"], "scans-per-meter"),
     ],
@@ -62,4 +91,10 @@ def test_bad_options_exit_2_with_message(tmp_path: Path, args: list[str], messag
 def test_help_lists_examples() -> None:
     result = CliRunner().invoke(app, ["synth", "--help"])
     assert result.exit_code == 0
-    assert "strawberry-tunnel" in result.output
+    assert "strawberry-tunnel" in result.output and "--preview docs/img/synth" in result.output
+
+
+def test_nothing_to_do_exits_2() -> None:
+    result = CliRunner().invoke(app, ["synth"])
+    assert result.exit_code == 2
+    assert "OUT_DIR" in result.output and "--preview" in result.output

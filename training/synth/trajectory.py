@@ -270,10 +270,12 @@ def plan_trajectory(
     if spec.stop_probability > 0:
         duration_s = 2 * duration_s + 60.0  # room for the stops
     knots = rng.uniform(low, high, int(duration_s / 4.0) + 2)  # a new speed every 4 s
-    if spec.stop_probability > 0:
-        knots[rng.random(len(knots)) < spec.stop_probability] = 0.0
+    stops = rng.random(len(knots)) < spec.stop_probability if spec.stop_probability > 0 else None
     times = np.arange(0.0, duration_s, 1.0 / frame_rate_hz)
     speed = np.interp(times, np.arange(len(knots)) * 4.0, knots)
+    if stops is not None:  # stand still for 3 s around each stop knot
+        near_stop = np.abs(times[:, None] - 4.0 * np.flatnonzero(stops)[None, :]) < 1.5
+        speed[near_stop.any(axis=1)] = 0.0
     travelled = np.concatenate([[0.0], np.cumsum(speed[:-1] / frame_rate_hz)])
     frames = np.flatnonzero(travelled <= total)
     frame_step = max(1, round(frame_rate_hz / (mean_speed * scans_per_meter)))
