@@ -10,6 +10,12 @@ are comparable with ``pnpgap train`` / ``pnpgap eval``.
 
 It is a resumable batch job: each (model, fold) writes ``fold.json`` beside its checkpoint and
 is skipped when run again with the same output folder.
+
+Beside the trained rows, ``baselines`` (Scan Context, MapClosures, the runtime pipeline, ...)
+and already exported ``onnx_models`` (the shipped model, an untrained network) run on the same
+held-out sequences through ``pnpgap.training.evaluation.baselines_eval``: one table of Recall@1,
+Recall@1%, F1max, recall at 95 % precision and ms per query, side by side. With
+``train=False`` only those run (no torch needed).
 """
 
 from __future__ import annotations
@@ -25,7 +31,14 @@ from typing import Any
 
 from .report import Table, machine_info, write_json
 
-__all__ = ["PRESETS", "RetrievalConfig", "Variant", "build_variants", "run_retrieval"]
+__all__ = [
+    "PRESETS",
+    "RetrievalConfig",
+    "Variant",
+    "build_variants",
+    "methods_tables",
+    "run_retrieval",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -180,6 +193,9 @@ class RetrievalConfig:
     overrides: tuple[str, ...] = ()
     device: str = "cpu"
     show_progress: bool = False
+    baselines: tuple[str, ...] = ()
+    onnx_models: tuple[str, ...] = ()
+    train: bool = True
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -193,6 +209,18 @@ class RetrievalConfig:
             raise ValueError(f"select_on must be 'none' or 'test', got {self.select_on!r}")
         if self.device not in ("cpu", "cuda", "auto"):
             raise ValueError(f"device must be cpu, cuda or auto, got {self.device!r}")
+        from pnpgap.training.evaluation.baselines import BASELINES
+
+        unknown_baselines = [b for b in self.baselines if b not in BASELINES]
+        if unknown_baselines:
+            raise ValueError(
+                f"unknown baseline(s) {unknown_baselines}; choose from {', '.join(BASELINES)}"
+            )
+        not_onnx = [m for m in self.onnx_models if not m.endswith(".onnx")]
+        if not_onnx:
+            raise ValueError(f"onnx_models must be .onnx files, got {not_onnx}")
+        if not self.train and not (self.baselines or self.onnx_models):
+            raise ValueError("train=False needs baselines or onnx_models to run")
 
 
 def _sequences(config: RetrievalConfig, preset: RetrievalPreset, out_dir: Path) -> list[Path]:
@@ -310,15 +338,19 @@ def run_retrieval(config: RetrievalConfig) -> dict[str, Any]:
         ImportError: torch (``pnpgap[train]``) is missing.
         DatasetError: ``data`` holds no sequence; ConfigError: bad trainer overrides.
     """
-    try:
-        import torch  # noqa: F401
-    except ImportError as err:
-        raise ImportError("the retrieval benchmark needs: pip install 'pnpgap[train]'") from err
+    if config.train:
+        try:
+            import torch  # noqa: F401
+        except ImportError as err:
+            raise ImportError(
+                "the retrieval benchmark needs: pip install 'pnpgap[train]' (or train=False "
+                "with baselines/onnx_models only)"
+            ) from err
     preset = PRESETS[config.preset]
     out_dir = Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     sequences = _sequences(config, preset, out_dir)
-    if len(sequences) < 2:
+    if config.train and len(sequences) < 2:
         raise ValueError(
             f"leave-one-sequence-out needs >= 2 sequences, found {len(sequences)} "
             f"({', '.join(p.name for p in sequences)})"
@@ -327,8 +359,10 @@ def run_retrieval(config: RetrievalConfig) -> dict[str, Any]:
     if config.folds is not None and len(held_outs) != len(config.folds):
         names = ", ".join(p.name for p in sequences)
         raise ValueError(f"folds {list(config.folds)} not all among the sequences: {names}")
-    variants = build_variants(
-        config.models, slc=config.slc, ablation=config.ablation, preset=preset
+    variants = (
+        build_variants(config.models, slc=config.slc, ablation=config.ablation, preset=preset)
+        if config.train
+        else []
     )
     folds: dict[str, dict[str, dict[str, Any]]] = {}
     for variant in variants:
@@ -347,9 +381,95 @@ def run_retrieval(config: RetrievalConfig) -> dict[str, Any]:
         "variants": [dataclasses.asdict(v) for v in variants],
         "folds": folds,
     }
+    plots: list[Path] = []
+    if config.baselines or config.onnx_models:
+        methods = _run_methods(config, held_outs)
+        result["methods"] = methods_payload = _methods_payload(methods)
+        result["methods_order"] = list(methods_payload["mean"])
+        plots += _method_plots(methods, out_dir / "plots")
     result["tables"] = [t.to_dict() for t in retrieval_tables(result)]
-    result["plots"] = [str(p) for p in _plots(result, out_dir / "plots")]
+    result["plots"] = [str(p) for p in [*_plots(result, out_dir / "plots"), *plots]]
     return result
+
+
+def _run_methods(config: RetrievalConfig, held_outs: list[Path]) -> Any:
+    """The exported models and baselines on the held-out sequences (one shared pass each)."""
+    from pnpgap.training.evaluation.baselines_eval import evaluate_models_and_baselines
+
+    return evaluate_models_and_baselines(
+        held_outs,
+        list(config.onnx_models),
+        list(config.baselines),
+        show_progress=config.show_progress,
+    )
+
+
+def _methods_payload(methods: Any) -> dict[str, Any]:
+    from pnpgap.training.evaluation.baselines_eval import methods_summary
+
+    payload: dict[str, Any] = methods_summary(methods.results, include_curve=True)
+    payload["sources"] = dict(methods.sources)
+    return payload
+
+
+def _method_plots(methods: Any, folder: Path) -> list[Path]:
+    """Precision-recall per held-out sequence and each method's top-1 score histogram."""
+    try:
+        return [p for p in methods.write_plots(folder / "methods", precision_recall=True)]
+    except ImportError as err:  # matplotlib is an optional extra
+        logger.warning("no method plots: %s", err)
+        return []
+
+
+def _pct(value: float | None) -> str:
+    return "-" if value is None or value != value else f"{100 * value:.1f}"
+
+
+def methods_tables(result: dict[str, Any]) -> list[Table]:
+    """All methods side by side: R@1 per held-out sequence and MEAN, then the MEAN of R@1%,
+    F1max, recall at 95 % and 100 % precision and ms per query."""
+    payload = result.get("methods")
+    if not payload:
+        return []
+    seqs: list[str] = result["sequences"]
+    rows = []
+    for name in result["methods_order"]:
+        per_seq = payload["methods"][name]
+        mean = payload["mean"][name]
+        ms = mean["ms_per_query"]
+        rows.append(
+            (
+                name,
+                *(_pct(per_seq[s]["recall"]["recall_at_1"]) for s in seqs),
+                _pct(mean["recall_at_1"]),
+                _pct(mean["recall_at_1pct"]),
+                f"{mean['f1_max']:.3f}",
+                _pct(mean["recall_at_95p"]),
+                _pct(mean["recall_at_100p"]),
+                "-" if ms != ms else f"{ms:.2f}",
+            )
+        )
+    return [
+        Table(
+            title="All methods on the held-out sequences (same protocol, same queries)",
+            columns=(
+                "method",
+                *(f"R@1 % {s}" for s in seqs),
+                "R@1 % MEAN",
+                "R@1% % MEAN",
+                "F1max MEAN",
+                "R@95%P % MEAN",
+                "R@100%P % MEAN",
+                "ms/query MEAN",
+            ),
+            rows=tuple(rows),
+            note=(
+                "F1max and R@xx%P: precision-recall over every scan (accepted top-1 answers "
+                "of scans without a revisit are false positives). ms/query: one scan described "
+                "and searched on this machine."
+            ),
+        )
+    ]
 
 
 def _metric(fold: dict[str, Any], metric: str) -> float:
@@ -423,7 +543,7 @@ def retrieval_tables(result: dict[str, Any]) -> list[Table]:
                 note="In the shape of the paper's Table (ablation); GeM and MAC for reference.",
             )
         )
-    return tables
+    return tables + methods_tables(result)
 
 
 def _plots(result: dict[str, Any], folder: Path) -> list[Path]:

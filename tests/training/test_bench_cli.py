@@ -107,3 +107,32 @@ def test_retrieval_tables_have_the_papers_shape() -> None:
     assert r1.rows[0][1] == "0.100/0.200 (+0.100)" and r1.rows[0][3] == "0.105/0.205 (+0.100)"
     assert r1pct.rows[1][1].startswith("0.500/0.600")
     assert abl.columns[0] == "aggregator" and len(abl.rows) == 5 and abl.rows[0][0] == "GAP"
+
+
+def test_bench_retrieval_baselines_without_training(tmp_path: Path, make_tiny_onnx: object) -> None:
+    """--no-train: an exported model and Scan Context side by side, no torch needed."""
+    pytest.importorskip("matplotlib")
+    from pnpgap.training.synth import SynthConfig, generate_sequence
+
+    data = tmp_path / "data"
+    generate_sequence(data / "val_seq", SynthConfig(rows=1, revisits=2, azimuth_steps=90))
+    model = make_tiny_onnx(path=tmp_path / "tiny.onnx")  # type: ignore[operator]
+    out = tmp_path / "bench"
+    args = ["bench", "retrieval", "--data", str(data), "--no-train", "--out", str(out)]
+    args += ["--onnx-model", str(model), "--baselines", "scancontext,scancontext-exhaustive"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    payload = json.loads((out / "retrieval.json").read_text())
+    assert payload["folds"] == {} and payload["sequences"] == ["val_seq"]
+    order = payload["methods_order"]
+    assert order == ["tiny", "Scan Context", "Scan Context (exhaustive)"]
+    (table,) = [t for t in payload["tables"] if t["title"].startswith("All methods")]
+    assert [row[0] for row in table["rows"]] == order
+    assert table["columns"][1] == "R@1 % val_seq" and "ms/query MEAN" in table["columns"]
+    mean = payload["methods"]["mean"]["Scan Context (exhaustive)"]
+    assert 0.0 < mean["recall_at_1"] <= 1.0 and mean["ms_per_query"] > 0
+    assert any(p.endswith("val_seq_precision_recall.png") for p in payload["plots"])
+    assert "All methods" in (out / "retrieval.md").read_text()
+
+    bad = runner.invoke(app, [*args[:7], "--baselines", "nope"])
+    assert bad.exit_code == 2 and "nope" in bad.output

@@ -245,12 +245,31 @@ def retrieval(
     ),
     device: str = typer.Option("cpu", "--device", help="cpu | cuda | auto."),
     json_out: Path | None = typer.Option(None, "--json", dir_okay=False, help="Also write here."),
+    baselines: str | None = typer.Option(
+        None,
+        "--baselines",
+        help="Comma list run on the held-out sequences beside the models: scancontext, "
+        "scancontext-exhaustive, mapclosures, mapclosures-aggregated, pipeline, rerank.",
+    ),
+    onnx_models: list[Path] = typer.Option(
+        [],
+        "--onnx-model",
+        exists=True,
+        dir_okay=False,
+        help="An exported model scored as is (e.g. the shipped or an untrained one); repeatable.",
+    ),
+    train: bool = typer.Option(
+        True, "--train/--no-train", help="Train the compared models (off: baselines only)."
+    ),
 ) -> None:
-    """Recall@1 / Recall@1% of every model with and without SLC, leave-one-sequence-out.
+    """Recall@1 / Recall@1% of every model with and without SLC, leave-one-sequence-out, and
+    baselines side by side with F1max, recall at 95 % precision and ms per query.
 
     Writes OUT/retrieval.json, OUT/retrieval.md and OUT/plots/*.png.
 
     Examples:
+
+        pnpgap bench retrieval --data held/ --no-train --onnx-model m.onnx --baselines scancontext
 
         pnpgap bench retrieval --preset tiny
 
@@ -278,6 +297,9 @@ def retrieval(
             overrides=tuple(overrides),
             device=device,
             show_progress=True,
+            baselines=tuple(b.strip() for b in (baselines or "").split(",") if b.strip()),
+            onnx_models=tuple(str(p) for p in onnx_models),
+            train=train,
         )
         result = run_retrieval(config)
     except ValueError as err:
