@@ -270,7 +270,9 @@ def plot_score_histogram(
     figure, axes = plt.subplots(figsize=(6, 4))
     try:
         if len(values):
-            low, high = float(values.min()), float(values.max())
+            # The lowest 2 % (far-off scans without a revisit) would squeeze the overlap that
+            # matters into a few bins; they are clipped into the first bin instead.
+            low, high = float(np.quantile(values, 0.02)), float(values.max())
             edges = np.linspace(low, high if high > low else low + 1e-6, bins + 1)
             colours = {
                 "true": "tab:green",
@@ -282,7 +284,7 @@ def plot_score_histogram(
                     continue
                 median = float(np.median(group))
                 axes.hist(
-                    group,
+                    np.clip(group, edges[0], edges[-1]),
                     bins=edges,
                     histtype="step",
                     linewidth=1.5,
