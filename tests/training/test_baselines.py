@@ -147,3 +147,25 @@ def test_eval_cli_pr_and_baselines(
         app, ["eval", str(tiny_sequences["val"]), "--model", str(model), "--baselines", "sc"]
     )
     assert bad.exit_code == 2 and "scancontext" in bad.output
+
+
+def test_untrained_baseline_is_an_exported_random_network(
+    tiny_sequences: dict[str, Path], tmp_path: Path
+) -> None:
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from pnpgap.training.evaluation.baselines_eval import evaluate_models_and_baselines
+    from pnpgap.training.evaluation.orchestration import ProtocolSettings
+
+    report = evaluate_models_and_baselines(
+        [tiny_sequences["val"]],
+        [],
+        ["untrained", "scancontext"],
+        settings=ProtocolSettings(window_frames=20),
+        untrained_dir=tmp_path / "untrained",
+    )
+    assert list(report.results) == ["untrained network", "Scan Context"]
+    assert (tmp_path / "untrained" / "untrained_s0_2048.json").is_file()
+    assert report.sources["untrained network"].startswith("baseline")
+    item = report.results["untrained network"]["val_seq"]
+    assert item.result.num_counted > 0 and np.isfinite(item.top1.scores).all()

@@ -249,7 +249,8 @@ def retrieval(
         None,
         "--baselines",
         help="Comma list run on the held-out sequences beside the models: scancontext, "
-        "scancontext-exhaustive, mapclosures, mapclosures-aggregated, pipeline, rerank.",
+        "scancontext-exhaustive, mapclosures, mapclosures-aggregated, pipeline, rerank, "
+        "untrained.",
     ),
     onnx_models: list[Path] = typer.Option(
         [],

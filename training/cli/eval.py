@@ -126,7 +126,8 @@ def eval_command(
         "--baselines",
         callback=_check_baselines,
         help="Comma list run beside the models on the same queries: scancontext, "
-        "scancontext-exhaustive, mapclosures, mapclosures-aggregated, pipeline, rerank.",
+        "scancontext-exhaustive, mapclosures, mapclosures-aggregated, pipeline, rerank, "
+        "untrained.",
     ),
 ) -> None:
     """Recall@1, Recall@1%, the authors' Recall@max(25,1%), the Recall@k curve and per-segment

@@ -373,6 +373,7 @@ BASELINES: dict[str, BaselineSpec] = {
     "rerank": BaselineSpec(
         "descriptor top-25 re-ranked by Scan Context distance (evaluation-side)", needs_model=True
     ),
+    "untrained": BaselineSpec("PointNetPGAP with random weights (seed 0), exported; needs torch"),
 }
 
 
@@ -402,6 +403,11 @@ def make_baseline(
         return MapClosuresMethod(aggregate=name == "mapclosures-aggregated")
     if name == "pipeline":
         return PipelineMethod(model)
+    if name == "untrained":
+        raise ValueError(
+            "the untrained baseline is an exported model: build it with "
+            "baselines_untrained.write_untrained_model and score it as a DescriptorMethod"
+        )
     if embedder is None:
         raise ValueError("the rerank baseline needs a descriptor model (--model)")
     return RerankMethod(embedder)

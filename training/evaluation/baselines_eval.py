@@ -303,11 +303,14 @@ def evaluate_models_and_baselines(
     device: str = "cpu",
     threads: int | None = None,
     show_progress: bool = False,
+    untrained_dir: str | Path | None = None,
 ) -> MethodsReport:
     """Each model (``.onnx`` or checkpoint) and each named baseline on the same sequences.
 
     Model-based baselines (``rerank``, ``pipeline``) use the first model; ``pipeline`` needs
     it to be ``.onnx`` (the runtime loads ONNX only); with no model they use the shipped one.
+    ``untrained`` exports a random-init network (needs torch) into ``untrained_dir`` (default:
+    a new temporary folder) and scores it like a model.
 
     Raises:
         ValueError: an unknown baseline name (the valid ones are listed).
@@ -334,6 +337,20 @@ def evaluate_models_and_baselines(
         load_embedder(m, name=n, device=device, threads=threads)
         for m, n in zip(models, names, strict=True)
     ]
+    untrained = []
+    if "untrained" in baselines:
+        import tempfile
+
+        from pnpgap.training.evaluation.baselines_untrained import (
+            UNTRAINED_NAME,
+            write_untrained_model,
+        )
+
+        folder = Path(untrained_dir or tempfile.mkdtemp(prefix="pnpgap-untrained-"))
+        untrained = [
+            load_embedder(write_untrained_model(folder), name=UNTRAINED_NAME, threads=threads)
+        ]
+        baselines = [b for b in baselines if b != "untrained"]
     first_model = Path(models[0]) if models else None
     if any(BASELINES[b].needs_model for b in baselines) and not embedders:
         from pnpgap_infer.assets import default_model_path
@@ -349,7 +366,7 @@ def evaluate_models_and_baselines(
         )
 
     def make() -> list[Method]:
-        methods: list[Method] = [DescriptorMethod(e) for e in embedders]
+        methods: list[Method] = [DescriptorMethod(e) for e in [*embedders, *untrained]]
         for name in baselines:
             methods.append(
                 make_baseline(
@@ -370,8 +387,11 @@ def evaluate_models_and_baselines(
         show_progress=show_progress,
     )
     sources = {e.name: e.source for e in embedders}
+    sources.update({e.name: "baseline (random init, onnx)" for e in untrained})
     probe = make()
-    sources.update({m.name: f"baseline ({m.kind})" for m in probe[len(embedders) :]})
+    sources.update(
+        {m.name: f"baseline ({m.kind})" for m in probe[len(embedders) + len(untrained) :]}
+    )
     return MethodsReport(
         sequences=tuple(loaded), results=results, sources=sources, settings=settings
     )
