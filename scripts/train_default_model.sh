@@ -15,11 +15,21 @@ pnpgap synth "$OUT/test" --preset strawberry-tunnel --seed 11 --no-plot
 
 TRAIN=(--data "$OUT/data/orchard-s0" --data "$OUT/data/orchard-s1" --data "$OUT/data/orchard-s2"
        --data "$OUT/data/cherry-s0" --val "$OUT/data/orchard-s3")
-COMMON=(--preset cpu-small --set train.threads="$THREADS" --set train.epochs=60 --set train.patience=15)
+# The shipped model was trained with cpu-small as it was then (per-tuple negatives, float32
+# cache, shuffled points, torch's default AdamW kernel); these pin those values, the same ones
+# `pnpgap bench train` times as "before" (training/config.py CPU_SMALL_BEFORE).
+BEFORE=(--set data.cache_dtype=float32 --set data.shuffle_points=true --set loss.pool_negatives=3
+        --set train.batch_tuples=8 --set train.max_steps_per_epoch=40
+        --set train.optimizer_impl=default)
+COMMON=(--preset cpu-small "${BEFORE[@]}" --set train.threads="$THREADS" --set train.epochs=60
+        --set train.patience=15)
+# Each run writes last.pt every epoch; rerunning this script resumes an interrupted run exactly.
+resume_flag() { if [[ -f "$1/last.pt" ]]; then echo --resume; fi; }
 # With SLC (the shipped model); segment labels shared across fields: "row k" is one class.
-pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --set data.segment_labels=shared --out "$OUT/slc"
+pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --set data.segment_labels=shared --out "$OUT/slc" \
+    $(resume_flag "$OUT/slc")
 # The same without SLC, and an untrained network, for the model card's comparison.
-pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --no-slc --out "$OUT/noslc"
+pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --no-slc --out "$OUT/noslc" $(resume_flag "$OUT/noslc")
 python scripts/untrained_checkpoint.py "$OUT/untrained/best.pt" --num-points 2048
 
 for run in slc noslc untrained; do

@@ -592,6 +592,7 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
     start_epoch, history = 0, []
+    already_stopped = False
     best_recall: float | None = None
     best_epoch: int | None = None
     initial_recall: float | None = None
@@ -618,6 +619,7 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
         stale = int(metrics.get("epochs_without_improvement", 0))
         history = _read_history(out_dir, loaded.epoch)
         _check_resume_order(loaded.resume_state, tc.seed, ctx.world, last_path)
+        already_stopped = bool(loaded.resume_state.get("stopped_early", False))
         if loaded.resume_state.get("rng"):
             _restore_rng_state(loaded.resume_state["rng"], device)
         logger.info("resuming %s from epoch %d", out_dir, start_epoch)
@@ -652,10 +654,12 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
             logger.info("untrained val Recall@1 %.3f", initial_recall)
 
     writer = _tensorboard(tc.tensorboard and ctx.main, out_dir)
-    stopped_early = False
+    stopped_early = already_stopped
+    if already_stopped:
+        logger.info("%s stopped early at epoch %d; nothing to resume", out_dir, start_epoch - 1)
     last_epoch = start_epoch - 1
     try:
-        for epoch in range(start_epoch, tc.epochs):
+        for epoch in range(start_epoch, tc.epochs if not already_stopped else start_epoch):
             started = time.perf_counter()
             sampler.set_epoch(epoch)
             rng = np.random.default_rng([tc.seed, epoch, ctx.rank])
@@ -723,7 +727,12 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
                 }
                 if flags[1]:
                     save_checkpoint(best_path, **common)
-                resume_state = {"rng": _rng_state(device), "seed": tc.seed, "world": ctx.world}
+                resume_state = {
+                    "rng": _rng_state(device),
+                    "seed": tc.seed,
+                    "world": ctx.world,
+                    "stopped_early": bool(flags[2]),
+                }
                 save_checkpoint(
                     last_path,
                     optimizer_state=optimizer.state_dict(),
@@ -756,7 +765,7 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
         if writer is not None:
             writer.close()
     _barrier(ctx)
-    if last_epoch < start_epoch and ctx.main:
+    if last_epoch < start_epoch and ctx.main and not already_stopped:
         logger.warning(
             "no epoch to train: epochs=%d and the run is at epoch %d", tc.epochs, start_epoch
         )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -74,3 +75,34 @@ def test_saved_yaml_reloads_identically(tmp_path: Path) -> None:
     assert load_config(path) == config
     assert config_from_dict(config.to_dict()) == config
     assert "num_points: 128" in config_to_yaml(config)
+
+
+def test_cpu_small_speedups_and_its_earlier_values() -> None:
+    from pnpgap.training.config import CPU_SMALL_BEFORE
+
+    now = load_config(preset="cpu-small")
+    assert now.loss.pool_negatives == 0 and now.data.cache_dtype == "float16"
+    assert now.train.optimizer_impl == "fused" and not now.data.shuffle_points
+    # Same tuples per epoch as before: 16 x 20 = 8 x 40.
+    assert now.train.batch_tuples * now.train.max_steps_per_epoch == 320
+    before = load_config(preset="cpu-small", overrides=CPU_SMALL_BEFORE)
+    assert before.loss.pool_negatives == 3 and before.data.cache_dtype == "float32"
+    assert before.train.optimizer_impl == "default" and before.data.shuffle_points
+    assert (before.train.batch_tuples, before.train.max_steps_per_epoch) == (8, 40)
+    paper = load_config(preset="paper")  # the paper preset keeps torch's defaults
+    assert paper.train.optimizer_impl == "default" and paper.data.cache_dtype == "float32"
+    assert paper.loss.pool_negatives is None and paper.data.shuffle_points
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("train.optimizer_impl=adam8bit", "train.optimizer_impl"),
+        ("data.cache_dtype=int8", "data.cache_dtype"),
+    ],
+)
+def test_speed_settings_are_checked(override: str, key: str) -> None:
+    with pytest.raises(ConfigError, match=re.escape(key)):
+        load_config(overrides=[override])
+    with pytest.raises(ConfigError, match=r"loss\.pool_negatives"):
+        load_config(overrides=["loss.pool_negatives=-1"])

@@ -63,3 +63,18 @@ def test_two_epochs_equal_one_plus_resume(
     ]
     assert straight.best_epoch == resumed.best_epoch
     assert straight.initial_val_recall_at_1 == resumed.initial_val_recall_at_1
+
+
+def test_resuming_an_early_stopped_run_trains_nothing(
+    tiny_sequences: dict[str, Path], tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    train(_config(tiny_sequences, out, 1))
+    payload = torch.load(out / "last.pt", weights_only=True)
+    assert payload["resume_state"]["stopped_early"] is False
+    assert set(payload["resume_state"]["rng"]) >= {"torch", "numpy", "python"}
+    payload["resume_state"]["stopped_early"] = True  # as if patience had run out at epoch 0
+    torch.save(payload, out / "last.pt")
+    resumed = train(_config(tiny_sequences, out, 3), resume=True)
+    assert resumed.stopped_early and [row["epoch"] for row in resumed.history] == [0]
+    assert load_checkpoint(out / "last.pt").epoch == 0
