@@ -78,3 +78,10 @@ def test_export_model_returns_what_it_wrote(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="--held-out"):
         export_model(ckpt, precision="int8")
     assert not ckpt.with_suffix(".onnx").exists()
+
+
+def test_sidecars_hold_only_precisions_an_exporter_writes() -> None:
+    """Sidecar precision values are exactly what the exporters write (fp16 is never produced)."""
+    from pnpgap_infer.meta import PRECISIONS
+
+    assert PRECISIONS == EXPORT_PRECISIONS

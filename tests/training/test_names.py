@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 from pnpgap.training.names import AGGREGATORS, MODEL_KINDS
 
@@ -31,3 +34,9 @@ def test_bench_and_benchmarks_use_the_same_names() -> None:
     from benchmarks.runtime import MODELS
 
     assert MODELS is MODEL_KINDS and _MODEL_NAMES is MODEL_KINDS
+
+
+def test_names_load_no_torch() -> None:
+    code = "import sys, pnpgap.training.names; assert 'torch' not in sys.modules"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
