@@ -9,8 +9,10 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 import os
 import re
+import shutil
 from contextlib import suppress
 from pathlib import Path
 from typing import Any
@@ -18,16 +20,22 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from .atomic import write_bytes_atomic
 from .contract import METRIC
 from .errors import IndexMismatchError
 
 __all__ = [
     "DATABASE_KIND",
     "FORMAT_VERSION",
+    "MODEL_SUFFIX",
+    "check_faiss_name_free",
+    "copy_model_beside",
     "encode_ids",
     "encode_metadata",
     "fsync_dir",
     "generation_pattern",
+    "link_current_faiss",
+    "map_model_path",
     "parse_ids",
     "parse_metadata",
     "read_data_file",
@@ -37,8 +45,11 @@ __all__ = [
     "write_durable",
 ]
 
+logger = logging.getLogger(__name__)
+
 DATABASE_KIND = "pnpgap-place-database"
 FORMAT_VERSION = 1
+MODEL_SUFFIX = ".model.onnx"  # map/index.model.onnx (+ index.model.json): the map's own model
 
 
 def fsync_dir(folder: Path) -> None:
@@ -65,7 +76,7 @@ def sha256_of(data: bytes | memoryview) -> str:
 
 
 def generation_pattern(stem: str) -> re.Pattern[str]:
-    return re.compile(rf"^{re.escape(stem)}\.g(\d{{6,}})\.(?:faiss|ids|npz)$")
+    return re.compile(rf"^{re.escape(stem)}\.g(\d{{6,}})\.(?:faiss|ids|npz|sig\.npz)$")
 
 
 def remove_other_generations(folder: Path, stem: str, keep: set[str]) -> None:
@@ -73,10 +84,90 @@ def remove_other_generations(folder: Path, stem: str, keep: set[str]) -> None:
     pattern = generation_pattern(stem)
     for entry in folder.iterdir():
         stale = pattern.match(entry.name) and entry.name not in keep
-        leftover = entry.name.startswith(f".{stem}.json.") and entry.name.endswith(".tmp")
+        leftover = (entry.name.startswith(f".{stem}.json.") and entry.name.endswith(".tmp")) or (
+            entry.name.startswith(f".{stem}.faiss.") and entry.name.endswith(".link")
+        )
         if stale or leftover:
             with suppress(FileNotFoundError):
                 entry.unlink()
+
+
+def link_current_faiss(link: Path, target_name: str) -> None:
+    """Point ``link`` (``map/index.faiss``) at the current generation's FAISS file atomically.
+
+    A relative symlink where the file system allows it, else a hard link, else a copy; each
+    is made under a temporary name and renamed over ``link``, so a reader never sees it half
+    made or missing once it exists.
+    """
+    folder = link.parent
+    temp = folder / f".{link.name}.{os.getpid()}.link"
+    temp.unlink(missing_ok=True)
+    try:
+        os.symlink(target_name, temp)
+    except (OSError, NotImplementedError):
+        try:
+            os.link(folder / target_name, temp)
+        except OSError:
+            shutil.copyfile(folder / target_name, temp)
+    os.replace(temp, link)
+    fsync_dir(folder)
+
+
+def check_faiss_name_free(link: Path, manifest_path: Path) -> None:
+    """Refuse to save over a FAISS file that no pnpgap database owns (it would be replaced)."""
+    if link.exists() and not link.is_symlink() and not manifest_path.exists():
+        raise IndexMismatchError(
+            f"{link}: a FAISS file without a pnpgap manifest ({manifest_path.name}) is already "
+            "there; saving would replace it. Choose another database path"
+        )
+
+
+def copy_model_beside(
+    manifest_path: Path, model_path: str | None, model_sha256: str | None
+) -> str | None:
+    """Copy the model and its sidecar into the map folder; returns the copy's bare file name.
+
+    Skipped when the copy there already has this sha256 (every later save). ``None`` when the
+    database has no model path (descriptors added without a model) or that file is gone.
+    """
+    if model_path is None:
+        return None
+    source = Path(model_path)
+    target = manifest_path.with_name(manifest_path.stem + MODEL_SUFFIX)
+    target_sidecar = target.with_suffix(".json")
+    if target_sidecar.is_file() and target.is_file():
+        try:
+            existing = json.loads(target_sidecar.read_bytes()).get("onnx_sha256")
+        except (OSError, ValueError, AttributeError):
+            existing = None
+        if existing == model_sha256:
+            return target.name
+    if not source.is_file() or not source.with_suffix(".json").is_file():
+        # A save must never fail (and lose the map) because the model moved; the map then
+        # needs --model to reopen, which loading says.
+        logger.warning(
+            "%s: model %s or its sidecar is missing, so the map does not carry its model",
+            manifest_path,
+            source,
+        )
+        return None
+    # Model first, sidecar last: a reader only trusts a pair whose sidecar hash matches.
+    write_bytes_atomic(target, source.read_bytes())
+    write_bytes_atomic(target_sidecar, source.with_suffix(".json").read_bytes())
+    return target.name
+
+
+def map_model_path(manifest_path: Path, manifest: dict[str, Any]) -> Path | None:
+    """The model a saved map should load with: its own copy, else the remembered path."""
+    name = manifest.get("model_file")
+    if isinstance(name, str) and Path(name).name == name:
+        local = manifest_path.parent / name
+        if local.is_file():
+            return local
+    remembered = manifest.get("model_path")
+    if isinstance(remembered, str) and Path(remembered).is_file():
+        return Path(remembered)
+    return None
 
 
 _MANIFEST_KEYS = {

@@ -23,6 +23,7 @@ from .poses import read_positions
 from .preprocess import preprocess_scan
 from .progress import track
 from .recognizer import PlaceRecognizer
+from .verify.store import PlaceSignature, VerificationSpec
 
 __all__ = ["BuildSummary", "build_database"]
 
@@ -55,6 +56,7 @@ class BuildSummary:
 @dataclass
 class _Pending:
     scans: list[npt.NDArray[np.float32]]
+    signatures: list[PlaceSignature | None]
     ids: list[str]
     poses: list[npt.NDArray[np.float64]]
     times: list[float]
@@ -69,6 +71,7 @@ def build_database(
     format: str | None = None,
     topic: str | None = None,
     index_spec: IndexSpec | None = None,
+    verification: VerificationSpec | bool = True,
     append: bool = False,
     save_every: int = 100,
     batch_size: int = 8,
@@ -88,6 +91,7 @@ def build_database(
         format: reader name overriding file extensions (``bin``, ``npy``, ``pcd``, ``ply``).
         topic: the bags' PointCloud2 topic (default: the only one).
         index_spec: FAISS index of a new database (default exact flat).
+        verification: stage-2 data of a new database (see :class:`PlaceRecognizer`).
         append: add to an existing database (and skip scan ids it already has).
         save_every: save after this many new scans.
         batch_size: scans per model call.
@@ -109,26 +113,28 @@ def build_database(
     started = time.perf_counter()
     db_path = Path(db_path)
     paths = expand_sources(sources, format=format)  # bad arguments fail before any model loads
-    recognizer = _open(db_path, model, index_spec, append, providers, threads)
+    recognizer = _open(db_path, model, index_spec, verification, append, providers, threads)
     total = count_scans(paths, topic=topic)
     positions = _positions(poses, total)
     database = recognizer.database
-    pending = _Pending([], [], [], [])
+    pending = _Pending([], [], [], [], [])
     added = skipped_existing = skipped_bad = unsaved = 0
 
     def flush() -> None:
         nonlocal added, unsaved
         if not pending.ids:
             return
-        recognizer.add_batch(
+        recognizer.add_descriptors(
             recognizer.model.embed(np.stack(pending.scans)),
             poses=np.stack(pending.poses),
             timestamps=np.asarray(pending.times, dtype=np.float64),
             scan_ids=list(pending.ids),
+            signatures=list(pending.signatures) if recognizer.verifies else None,
         )
         added += len(pending.ids)
         unsaved += len(pending.ids)
         pending.scans.clear()
+        pending.signatures.clear()
         pending.ids.clear()
         pending.poses.clear()
         pending.times.clear()
@@ -147,13 +153,17 @@ def build_database(
                 continue
             try:
                 # Preprocess now, so a bad scan is caught (or skipped) on its own, not mid-batch.
-                pending.scans.append(preprocess_scan(item.load(), config, source=item.scan_id))
+                points = item.load()
+                network_input = preprocess_scan(points, config, source=item.scan_id)
+                signature = recognizer.signature(points, source=item.scan_id)
             except ScanFormatError as err:  # EmptyScanError included
                 if not skip_bad:
                     raise
                 logger.warning("skipping %s: %s", item.scan_id, err)
                 skipped_bad += 1
                 continue
+            pending.scans.append(network_input)
+            pending.signatures.append(signature)
             pending.ids.append(item.scan_id)
             pending.poses.append(positions[number] if positions is not None else np.full(3, np.nan))
             pending.times.append(np.nan if item.timestamp is None else item.timestamp)
@@ -187,19 +197,26 @@ def _open(
     db_path: Path,
     model: str | Path | None,
     index_spec: IndexSpec | None,
+    verification: VerificationSpec | bool,
     append: bool,
     providers: Sequence[str] | None,
     threads: int | None,
 ) -> PlaceRecognizer:
     manifest = manifest_path_for(db_path)
     if not manifest.exists():
-        return PlaceRecognizer(model, providers=providers, threads=threads, index_spec=index_spec)
+        return PlaceRecognizer(
+            model,
+            providers=providers,
+            threads=threads,
+            index_spec=index_spec,
+            verification=verification,
+        )
     if not append:
         raise FileExistsError(
             f"{db_path}: a database is already there ({manifest}); pass --append to add to it "
             "or resume an interrupted build, or choose another --db"
         )
-    recognizer = PlaceRecognizer.from_database(db_path, model, providers=providers, threads=threads)
+    recognizer = PlaceRecognizer(model, db_path, providers=providers, threads=threads)
     stored = recognizer.database.spec
     if index_spec is not None and index_spec.index_type != stored.index_type:
         raise IndexMismatchError(

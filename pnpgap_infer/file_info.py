@@ -8,9 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from ._index_files import DATABASE_KIND
 from .errors import ScanFormatError
-from .index import PlaceDatabase, manifest_path_for
+from .index import DATABASE_KIND, PlaceDatabase, manifest_path_for, map_model_file
 from .io import READERS, inspect_bag, is_bag, read_scan
 
 __all__ = ["describe_file", "file_kind"]
@@ -65,7 +64,16 @@ def describe_file(
         return _model_facts(path.with_suffix(".onnx"))
     if kind == "database":
         database = PlaceDatabase.load(path)
-        return database.summary() | {"kind": "database", "path": str(manifest_path_for(path))}
+        model = map_model_file(path)
+        facts = database.summary() | {
+            "kind": "database",
+            "path": str(manifest_path_for(path)),
+            "model_file": None if model is None else str(model),
+            "queries": "two-stage (descriptor top-k, then Scan Context re-rank and yaw)"
+            if database.verification is not None
+            else "stage 1 only (descriptors; saved without stage-2 data: rebuild to verify)",
+        }
+        return facts
     if kind == "bag":
         info = inspect_bag(path, topic)
         return {"kind": "bag", "path": str(path), "topic": info.topic, "scans": info.count}

@@ -4,17 +4,25 @@ On disk a database named ``map/index.faiss`` is a *generation* of three data fil
 manifest that names them::
 
     map/index.json           manifest: format_version, generation, descriptor_dim, metric,
-                             index_type, model_onnx_sha256, model_path, count, and for each
-                             data file its name, size and sha256
+                             index_type, model_onnx_sha256, model_path, model_file, count,
+                             verification (stage-2 settings; absent in old databases), and
+                             for each data file its name, size and sha256
+    map/index.faiss          symlink to the current generation's FAISS file (a hard link or
+                             a copy where symlinks are unavailable): ``faiss.read_index`` opens it
     map/index.g000007.faiss  the FAISS index (row r = the r-th added place)
     map/index.g000007.ids    place ids, one per line (UTF-8 text)
     map/index.g000007.npz    poses (N, 3) float64, timestamps (N,) float64 seconds,
                              segments (N,) int32 (NaN / INT32_MIN mean "not given"); no pickle
+    map/index.g000007.sig.npz  stage-2 data per place (see :mod:`pnpgap_infer.verify.store`)
+    map/index.model.onnx     the model that made the descriptors, with its sidecar
+    map/index.model.json     ``index.model.json``: a copied map loads with no ``--model``
 
 **Crash safety.** ``save`` writes the next generation's data files under new names and fsyncs
 them, then writes the manifest to a temporary file, fsyncs it and switches with one atomic
 ``os.replace``; only then are older generations deleted. A crash at any point leaves either
-the previous manifest with its (untouched) files or the new one: never a mix.
+the previous manifest with its (untouched) files or the new one: never a mix. Readers go
+through the manifest; ``index.faiss`` is re-pointed (again by an atomic rename) right after
+the commit, for tools that open the FAISS file directly.
 
 **Threads.** Any number of threads may call :meth:`PlaceDatabase.search`, ``len()`` and
 :meth:`PlaceDatabase.save` at once (FAISS searches release the GIL and run in parallel);
@@ -32,7 +40,7 @@ import math
 import os
 import threading
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -42,10 +50,14 @@ import numpy.typing as npt
 from ._index_files import (
     DATABASE_KIND,
     FORMAT_VERSION,
+    check_faiss_name_free,
+    copy_model_beside,
     encode_ids,
     encode_metadata,
     fsync_dir,
     generation_pattern,
+    link_current_faiss,
+    map_model_path,
     parse_ids,
     parse_metadata,
     read_data_file,
@@ -57,6 +69,8 @@ from ._index_files import (
 from ._index_memory import NO_SEGMENT, MetadataColumns, ReadWriteLock, as_column
 from .contract import DESCRIPTOR_DIM, METRIC
 from .errors import IndexMismatchError, ModelContractError
+from .verify.score import stage1_score
+from .verify.store import PlaceSignature, SignatureStore, VerificationSpec
 
 __all__ = [
     "DATABASE_KIND",
@@ -66,11 +80,14 @@ __all__ = [
     "Match",
     "PlaceDatabase",
     "manifest_path_for",
+    "map_model_file",
+    "read_manifest",
 ]
 
 logger = logging.getLogger(__name__)
 
 INDEX_TYPES = ("flat", "hnsw", "ivf")
+_EXTENSIONS = {"faiss": "faiss", "ids": "ids", "metadata": "npz", "signatures": "sig.npz"}
 UNIT_NORM_TOLERANCE = 1e-3  # fp16 models give norms within ~1e-4; anything further is a bug
 _FAISS_HINT = "the place database needs faiss: pip install faiss-cpu"
 
@@ -150,6 +167,14 @@ class Match:
         pose: the place's (x, y, z) in metres, if one was given.
         timestamp: the place's time in seconds, if one was given.
         segment: the place's segment label, if one was given.
+        score: the final score in [0, 1], higher meaning more likely the same place; a fixed
+            calibrated map of the descriptor similarity and, after stage 2, the Scan Context
+            distance (:mod:`pnpgap_infer.verify.score`), so it means the same in every database.
+        verified: stage 2 ran on this match and its score reached the verification threshold.
+        yaw_deg: yaw of the query sensor relative to the place sensor (stage 2), else None.
+        relative_pose: 4x4 float64 query sensor frame -> place sensor frame
+            (``p_place = T @ p_query``), from registration when places keep points, else None.
+        scan_context_distance: stage 2's Scan Context distance in [0, 1], else None.
     """
 
     rank: int
@@ -160,11 +185,19 @@ class Match:
     pose: tuple[float, float, float] | None
     timestamp: float | None
     segment: int | None
+    score: float = 0.0
+    verified: bool = False
+    yaw_deg: float | None = None
+    relative_pose: npt.NDArray[np.float64] | None = field(default=None, compare=False)
+    scan_context_distance: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (``pnpgap query --json``)."""
-        values = asdict(self)
+        values = {name: getattr(self, name) for name in self.__dataclass_fields__}
         values["pose"] = list(self.pose) if self.pose is not None else None
+        values["relative_pose"] = (
+            None if self.relative_pose is None else np.asarray(self.relative_pose).tolist()
+        )
         return values
 
 
@@ -187,6 +220,7 @@ class PlaceDatabase:
         spec: IndexSpec | None = None,
         model_onnx_sha256: str | None = None,
         model_path: str | None = None,
+        verification: VerificationSpec | None = None,
     ) -> None:
         """Create an empty database.
 
@@ -194,7 +228,9 @@ class PlaceDatabase:
             descriptor_dim: D of every descriptor it will hold.
             spec: the FAISS index to use; default exact flat inner product.
             model_onnx_sha256: hash of the model whose descriptors it holds (checked on load).
-            model_path: where that model lives, so ``pnpgap query`` can find it again.
+            model_path: where that model lives; :meth:`save` copies it into the map folder.
+            verification: what each place stores for stage-2 verification; ``None`` keeps
+                descriptors only (stage 1 only, like databases saved before stage 2 existed).
         """
         if descriptor_dim < 1:
             raise ValueError(f"descriptor_dim must be >= 1, got {descriptor_dim}")
@@ -206,6 +242,7 @@ class PlaceDatabase:
         self._ids: list[str] = []
         self._rows: dict[str, int] = {}
         self._columns = MetadataColumns()
+        self._signatures = SignatureStore(verification) if verification is not None else None
         self._lock = ReadWriteLock()
         self._save_lock = threading.Lock()
         self._generation = 0
@@ -231,6 +268,11 @@ class PlaceDatabase:
         if isinstance(self._index, faiss.IndexIVF):
             return "ivf"
         return "flat"
+
+    @property
+    def verification(self) -> VerificationSpec | None:
+        """Stage-2 settings of this database, or ``None`` (descriptors only)."""
+        return None if self._signatures is None else self._signatures.spec
 
     @property
     def generation(self) -> int:
@@ -262,6 +304,7 @@ class PlaceDatabase:
         timestamps: npt.ArrayLike | None = None,
         scan_ids: Sequence[str | None] | None = None,
         segments: npt.ArrayLike | None = None,
+        signatures: Sequence[PlaceSignature | None] | None = None,
     ) -> list[int]:
         """Append places; returns their rows.
 
@@ -271,6 +314,8 @@ class PlaceDatabase:
             timestamps: (M,) seconds; NaN means "unknown".
             scan_ids: M unique ids without line breaks; ``None`` entries become the row number.
             segments: (M,) integer segment labels.
+            signatures: M stage-2 signatures (``None`` entries: none for that place); only
+                for a database with ``verification``.
 
         Raises:
             ModelContractError: wrong dimension, non-finite or non-unit descriptors.
@@ -289,6 +334,13 @@ class PlaceDatabase:
             segment_array = segment_array.astype(np.int32)
         if scan_ids is not None and len(scan_ids) != count:
             raise ValueError(f"got {count} descriptors but {len(scan_ids)} scan ids")
+        if signatures is not None:
+            if self._signatures is None:
+                raise ValueError(
+                    f"{self.path or 'this database'} keeps no stage-2 data (verification=None)"
+                )
+            if len(signatures) != count:
+                raise ValueError(f"got {count} descriptors but {len(signatures)} signatures")
         with self._lock.write():
             start = self._columns.count
             ids = [
@@ -298,6 +350,8 @@ class PlaceDatabase:
             self._check_new_ids(ids)
             self._add_vectors(vectors)
             self._columns.append(pose_array, time_array, segment_array)
+            if self._signatures is not None:
+                self._signatures.append(list(signatures) if signatures else [None] * count)
             self._ids.extend(ids)
             self._rows.update((scan_id, start + i) for i, scan_id in enumerate(ids))
             logger.debug("added %d place(s); database holds %d", count, start + count)
@@ -475,9 +529,38 @@ class PlaceDatabase:
                     else (float(pose[0]), float(pose[1]), float(pose[2])),
                     timestamp=None if math.isnan(stamp) else stamp,
                     segment=None if segment == NO_SEGMENT else segment,
+                    score=stage1_score(float(similarity)),
                 )
             )
         return matches
+
+    def stage2_contexts(
+        self, rows: Sequence[int]
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+        """Unit-column Scan Contexts of ``rows`` and whether each place has one.
+
+        Raises:
+            IndexMismatchError: the database keeps no stage-2 data (it names the database).
+        """
+        store = self._require_signatures()
+        with self._lock.read():
+            return store.contexts(rows)
+
+    def place_points(self, row: int) -> npt.NDArray[np.float32] | None:
+        """Downsampled points stored for ``row`` (sensor frame), or ``None`` if none are kept."""
+        store = self._require_signatures()
+        with self._lock.read():
+            return store.points(row)
+
+    def _require_signatures(self) -> SignatureStore:
+        if self._signatures is None:
+            where = self.path if self.path is not None else "this database"
+            raise IndexMismatchError(
+                f"{where}: holds descriptors only (no stage-2 data), so it cannot verify "
+                "matches; query it with verify=False, or rebuild it with this pnpgap "
+                "(pnpgap index build) to store Scan Contexts"
+            )
+        return self._signatures
 
     # ------------------------------------------------------------------ saving / loading
     def summary(self) -> dict[str, Any]:
@@ -494,6 +577,11 @@ class PlaceDatabase:
             "model_onnx_sha256": self.model_onnx_sha256,
             "model_path": self.model_path,
             "count": len(self),
+            "stage2": self._signatures is not None,
+            "verification": None
+            if self._signatures is None
+            else self._signatures.spec.to_dict()
+            | {"bytes_per_place": self._signatures.spec.bytes_per_place},
         }
 
     def save(self, path: str | Path) -> Path:
@@ -507,26 +595,41 @@ class PlaceDatabase:
         manifest_path = manifest_path_for(path)
         folder, stem = manifest_path.parent, manifest_path.stem
         folder.mkdir(parents=True, exist_ok=True)
+        check_faiss_name_free(manifest_path.with_suffix(".faiss"), manifest_path)
         with self._save_lock:
             with self._lock.read():  # only while copying to memory: the disk writes run unlocked
                 payloads = self._payloads()
                 summary = self.summary()
             generation = self._next_generation(manifest_path)
-            names = {
-                key: f"{stem}.g{generation:06d}.{ext}"
-                for key, ext in (("faiss", "faiss"), ("ids", "ids"), ("metadata", "npz"))
+            extensions = {
+                "faiss": "faiss",
+                "ids": "ids",
+                "metadata": "npz",
+                "signatures": "sig.npz",
             }
+            names = {key: f"{stem}.g{generation:06d}.{extensions[key]}" for key in payloads}
             files: dict[str, dict[str, Any]] = {}
             for key, data in payloads.items():
                 write_durable(folder / names[key], data)
                 files[key] = {"name": names[key], "bytes": len(data), "sha256": sha256_of(data)}
-            manifest = summary | {"generation": generation, "files": files}
+            model_file = copy_model_beside(manifest_path, self.model_path, self.model_onnx_sha256)
+            summary.pop("stage2")
+            if summary["verification"] is None:
+                summary.pop("verification")
+            else:
+                summary["verification"].pop("bytes_per_place")
+            manifest = summary | {
+                "generation": generation,
+                "files": files,
+                "model_file": model_file,
+            }
             temp = folder / f".{manifest_path.name}.{os.getpid()}.tmp"
             write_durable(temp, json.dumps(manifest, indent=2).encode() + b"\n")
             os.replace(temp, manifest_path)  # the commit point
             fsync_dir(folder)
             self._generation = generation
             self.path = manifest_path.with_suffix(".faiss")
+            link_current_faiss(manifest_path.with_suffix(".faiss"), names["faiss"])
             remove_other_generations(folder, stem, keep=set(names.values()))
         logger.debug(
             "saved %d places to %s (generation %d)", summary["count"], manifest_path, generation
@@ -535,7 +638,7 @@ class PlaceDatabase:
 
     def _payloads(self) -> dict[str, bytes]:
         count = self._columns.count
-        return {
+        payloads = {
             "faiss": _faiss().serialize_index(self._index).tobytes(),
             "ids": encode_ids(self._ids),
             "metadata": encode_metadata(
@@ -544,6 +647,9 @@ class PlaceDatabase:
                 self._columns.segments[:count],
             ),
         }
+        if self._signatures is not None:
+            payloads["signatures"] = self._signatures.encode()
+        return payloads
 
     def _next_generation(self, manifest_path: Path) -> int:
         """One past every generation seen: ours, the manifest's and stray files of crashed saves."""
@@ -596,16 +702,23 @@ class PlaceDatabase:
             spec = IndexSpec.from_dict(dict(manifest["index_spec"]))
         except (TypeError, ValueError) as err:
             raise IndexMismatchError(f"{manifest_path}: invalid index_spec ({err})") from err
+        verification: VerificationSpec | None = None
+        if manifest.get("verification") is not None:
+            try:
+                verification = VerificationSpec.from_dict(dict(manifest["verification"]))
+            except (TypeError, ValueError) as err:
+                raise IndexMismatchError(
+                    f"{manifest_path}: invalid verification settings ({err})"
+                ) from err
         database = cls(
             dim,
             spec=spec,
             model_onnx_sha256=stored_hash,
             model_path=manifest.get("model_path"),
+            verification=verification,
         )
-        payloads = {
-            key: read_data_file(manifest_path, manifest["files"], key)
-            for key in ("faiss", "ids", "metadata")
-        }
+        keys = ("faiss", "ids", "metadata") + (("signatures",) if verification else ())
+        payloads = {key: read_data_file(manifest_path, manifest["files"], key) for key in keys}
         database._restore(manifest_path, manifest, payloads)
         return database
 
@@ -638,5 +751,23 @@ class PlaceDatabase:
         self._rows = {scan_id: row for row, scan_id in enumerate(ids)}
         self._columns = MetadataColumns(max(count, 1024))
         self._columns.append(poses, timestamps, segments)
+        if self._signatures is not None:
+            self._signatures = SignatureStore.decode(
+                manifest_path.parent / files["signatures"]["name"],
+                payloads["signatures"],
+                count,
+                self._signatures.spec,
+            )
         self._generation = int(manifest["generation"])
         self.path = manifest_path.with_suffix(".faiss")
+
+
+def map_model_file(path: str | Path) -> Path | None:
+    """The model a saved database loads with: its own copy in the map folder, else the path it
+    remembers; ``None`` when neither exists.
+
+    Raises:
+        IndexMismatchError: no database manifest there (or a damaged one).
+    """
+    manifest_path = manifest_path_for(path)
+    return map_model_path(manifest_path, read_manifest(manifest_path))

@@ -1,15 +1,25 @@
-"""PlaceRecognizer: scan -> descriptor -> place database, the one object robot software uses.
+"""PlaceRecognizer: raw scan -> descriptor + signature -> place database, two-stage queries.
 
-A typical SLAM loop adds every scan and asks for loop-closure candidates among the places seen
-before the last few seconds, so the robot does not match the scan it has just taken::
+The robot loop queries each new scan against the places seen before the last few frames, then
+adds it::
 
-    recognizer = PlaceRecognizer.from_files("model.onnx")
-    for stamp_s, points, pose in scans:
-        descriptor = recognizer.describe(points)
-        for match in recognizer.query(descriptor, k=3, exclude_recent_s=20.0, timestamp=stamp_s):
-            ...  # verify match.row geometrically, then add a loop-closure edge
-        recognizer.add(descriptor, pose=pose, timestamp=stamp_s)
-    recognizer.save("map/index.faiss")
+    recognizer = PlaceRecognizer()            # shipped model; or PlaceRecognizer("model.onnx")
+    gate = LoopClosureGate.from_model(recognizer.model)    # measured thresholds, see README
+    for points, pose in scans:                # raw (N, 3+) scans in the sensor frame
+        matches = recognizer.query(points, k=1, exclude_recent=30)
+        closure = gate.update(matches, pose=pose)
+        if closure is not None:
+            ...  # loop-closure edge to closure.row; closure.yaw_deg, closure.relative_pose
+        recognizer.add(points, pose=pose)
+    recognizer.save("map/index.faiss")        # copies the model into map/; reopen it with
+                                              # PlaceRecognizer(database="map/index.faiss")
+
+**Two stages.** ``query`` takes the ``top_k`` (default :data:`DEFAULT_TOP_K`) most similar
+descriptors from FAISS, then re-ranks them by a calibrated score that adds the Scan Context
+distance of each candidate (stored at ``add`` time, 2.4 KB per place), and reports the yaw.
+Databases saved before stage 2 existed (or built with ``verification=False``) answer with
+stage 1 only. Methods that take ``points`` take raw scans; descriptors have their own
+methods (``add_descriptor``, ``add_descriptors``, ``query_descriptor``).
 
 ``describe``/``add``/``query`` never draw progress bars and log at DEBUG level at most.
 """
@@ -18,24 +28,29 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from ._index_files import read_manifest
 from .assets import default_model_path
 from .errors import IndexMismatchError, ModelFileError
-from .index import IndexSpec, Match, PlaceDatabase, manifest_path_for
+from .index import IndexSpec, Match, PlaceDatabase, manifest_path_for, map_model_file
 from .preprocess import preprocess_scan
 from .runtime import DescriptorModel
+from .verify.registration import register_scans
+from .verify.scan_context import normalize_columns, scan_context_distances
+from .verify.score import VERIFY_MIN_SCORE, stage2_score
+from .verify.store import PlaceSignature, VerificationSpec, make_signature, voxel_downsample
 
-__all__ = ["Match", "PlaceRecognizer"]
+__all__ = ["DEFAULT_TOP_K", "Match", "PlaceRecognizer"]
 
 logger = logging.getLogger(__name__)
 
-PointsOrDescriptor = npt.ArrayLike
+#: Stage-1 candidates re-ranked by stage 2 (measured: see README, "Two-stage queries").
+DEFAULT_TOP_K = 200
 
 
 class PlaceRecognizer:
@@ -51,25 +66,31 @@ class PlaceRecognizer:
     def __init__(
         self,
         model: str | Path | DescriptorModel | None = None,
-        index: str | Path | PlaceDatabase | None = None,
+        database: str | Path | PlaceDatabase | None = None,
         *,
         providers: Sequence[str] | None = None,
         threads: int | None = None,
         session: Any | None = None,
         index_spec: IndexSpec | None = None,
+        verification: VerificationSpec | bool = True,
+        top_k: int = DEFAULT_TOP_K,
     ) -> None:
-        """Load a model and, optionally, a saved database; same as :meth:`from_files`.
+        """Load a model and, optionally, a saved database (the one constructor).
 
         Args:
             model: ``model.onnx`` (with ``model.json`` beside it), a loaded
-                :class:`DescriptorModel`, or ``None`` for the default model shipped in
-                ``pnpgap_infer/assets``.
-            index: a saved database (``index.faiss``), a :class:`PlaceDatabase`, or ``None``
-                for a new empty one.
+                :class:`DescriptorModel`, or ``None``: the saved database's own model when
+                ``database`` is a path, else the default model shipped in ``pnpgap_infer/assets``.
+            database: a saved database (``map/index.faiss`` or ``map/index.json``), a
+                :class:`PlaceDatabase`, or ``None`` for a new empty one.
             providers: onnxruntime execution providers (default CPU).
             threads: onnxruntime intra-op threads.
             session: a prebuilt ``onnxruntime.InferenceSession`` of the model file.
             index_spec: the FAISS index of a *new* database (default exact flat).
+            verification: stage-2 data a *new* database keeps per place: ``True`` for the
+                default :class:`VerificationSpec` (Scan Context), a spec, or ``False`` for
+                descriptors only.
+            top_k: stage-1 candidates that stage 2 re-ranks.
 
         Raises:
             ModelFileError: model or sidecar missing/invalid (or no default model installed).
@@ -77,6 +98,9 @@ class PlaceRecognizer:
             ProviderError: an unavailable provider was requested.
             IndexMismatchError: the database is missing, damaged, or from another model.
         """
+        if top_k < 1:
+            raise ValueError(f"top_k must be >= 1, got {top_k}")
+        self.top_k = top_k
         if isinstance(model, DescriptorModel):
             if providers is not None or threads is not None or session is not None:
                 raise ValueError(
@@ -84,62 +108,40 @@ class PlaceRecognizer:
                 )
             self._model = model
         else:
-            path = default_model_path() if model is None else Path(model)
+            path = self._model_path(model, database)
             self._model = DescriptorModel.from_files(
                 path, providers=providers, threads=threads, session=session
             )
-        if index is not None and index_spec is not None:
-            raise ValueError("index_spec only applies to a new database (index=None)")
-        if index is None:
+        if database is not None and index_spec is not None:
+            raise ValueError("index_spec only applies to a new database (database=None)")
+        if database is None:
+            spec = VerificationSpec() if verification is True else verification or None
             self._database = PlaceDatabase(
                 self._model.descriptor_dim,
                 spec=index_spec,
                 model_onnx_sha256=self._model.onnx_sha256,
                 model_path=str(self._model.model_path.resolve()),
+                verification=spec,
             )
-        elif isinstance(index, PlaceDatabase):
-            self._database = self._checked(index, index.path or Path("<PlaceDatabase>"))
+        elif isinstance(database, PlaceDatabase):
+            self._database = self._checked(database, database.path or Path("<PlaceDatabase>"))
         else:
-            self._database = self._load_database(index)
+            self._database = self._load_database(database)
 
-    @classmethod
-    def from_files(
-        cls,
-        model: str | Path | None = None,
-        index: str | Path | None = None,
-        *,
-        providers: Sequence[str] | None = None,
-        threads: int | None = None,
-        session: Any | None = None,
-    ) -> PlaceRecognizer:
-        """Load ``model.onnx`` (default: the shipped model) and optionally ``index.faiss``."""
-        return cls(model, index, providers=providers, threads=threads, session=session)
-
-    @classmethod
-    def from_database(
-        cls,
-        index: str | Path,
-        model: str | Path | None = None,
-        *,
-        providers: Sequence[str] | None = None,
-        threads: int | None = None,
-    ) -> PlaceRecognizer:
-        """Open a saved database with the model it remembers (or ``model`` if given).
-
-        Raises:
-            ModelFileError: the remembered model file is gone and no ``model`` was given.
-            IndexMismatchError: the database is missing/damaged or ``model`` is another model.
-        """
-        if model is None:
-            manifest_path = manifest_path_for(index)
-            remembered = read_manifest(manifest_path).get("model_path")
-            if not isinstance(remembered, str) or not Path(remembered).is_file():
-                raise ModelFileError(
-                    f"{manifest_path}: the database was built with model {remembered!r}, which "
-                    "is not there any more; pass the model explicitly (--model model.onnx)"
-                )
-            model = remembered
-        return cls(model, index, providers=providers, threads=threads)
+    @staticmethod
+    def _model_path(model: str | Path | None, database: str | Path | PlaceDatabase | None) -> Path:
+        if model is not None:
+            return Path(model)
+        if database is None or isinstance(database, PlaceDatabase):
+            return default_model_path()
+        found = map_model_file(database)
+        if found is None:
+            raise ModelFileError(
+                f"{manifest_path_for(database)}: the database's model is neither in the map "
+                "folder nor at the path it remembers; pass the model explicitly "
+                "(--model model.onnx)"
+            )
+        return found
 
     # ------------------------------------------------------------------ properties
     @property
@@ -156,6 +158,11 @@ class PlaceRecognizer:
     def descriptor_dim(self) -> int:
         """D, the descriptor length."""
         return self._model.descriptor_dim
+
+    @property
+    def verifies(self) -> bool:
+        """Whether the database keeps stage-2 data, so ``query`` runs two stages."""
+        return self._database.verification is not None
 
     def __len__(self) -> int:
         return len(self._database)
@@ -199,79 +206,183 @@ class PlaceRecognizer:
             batch[i] = preprocess_scan(scans[i], config, source=name)
         return self._model.embed(batch)
 
-    def _as_descriptor(self, item: PointsOrDescriptor, source: str) -> npt.NDArray[np.float32]:
-        """A 1-D input is a descriptor (checked); anything else is a scan to describe."""
-        array = np.asarray(item)
-        if array.ndim == 1:
-            descriptor: npt.NDArray[np.float32] = self._database.check_descriptors(array)[0]
-            return descriptor
-        return self.describe(array, source=source)
+    def signature(self, points: npt.ArrayLike, *, source: str = "scan") -> PlaceSignature | None:
+        """Stage-2 data of one raw scan for this database (``None`` if it keeps none)."""
+        spec = self._database.verification
+        return None if spec is None else make_signature(points, spec, source=source)
 
-    # ------------------------------------------------------------------ database
+    # ------------------------------------------------------------------ adding
     def add(
         self,
-        points_or_descriptor: PointsOrDescriptor,
+        points: npt.ArrayLike,
         *,
         pose: npt.ArrayLike | None = None,
         timestamp: float | None = None,
         scan_id: str | None = None,
         segment: int | None = None,
     ) -> int:
-        """Add one place from a raw scan (N, 3+) or its descriptor (D,); returns its row.
+        """Add one place from a raw (N, 3+) scan; returns its row.
+
+        Args:
+            points: the scan in its sensor frame.
+            pose: the sensor's position: (x, y, z), or a 4x4 / 3x4 pose matrix (its
+                translation is stored).
+            timestamp: seconds. scan_id: a unique id (default the row). segment: a label.
 
         Raises:
-            ScanFormatError, EmptyScanError: bad scan. ModelContractError: bad descriptor.
-            ValueError: duplicate ``scan_id`` or malformed pose.
+            ScanFormatError, EmptyScanError: bad scan. ValueError: duplicate ``scan_id`` or
+            malformed pose.
         """
-        descriptor = self._as_descriptor(points_or_descriptor, scan_id or "scan")
-        return self._database.add(
-            descriptor,
-            poses=None if pose is None else np.asarray(pose, dtype=np.float64).reshape(1, -1),
+        source = scan_id or "scan"
+        descriptor = self.describe(points, source=source)
+        return self.add_descriptors(
+            descriptor[np.newaxis],
+            poses=None if pose is None else _position(pose)[np.newaxis],
             timestamps=None if timestamp is None else [timestamp],
             scan_ids=None if scan_id is None else [scan_id],
             segments=None if segment is None else [segment],
+            signatures=None if not self.verifies else [self.signature(points, source=source)],
         )[0]
 
     def add_batch(
         self,
-        items: Sequence[PointsOrDescriptor] | npt.NDArray[Any],
+        scans: Sequence[npt.ArrayLike] | npt.NDArray[Any],
         *,
         poses: npt.ArrayLike | None = None,
         timestamps: npt.ArrayLike | None = None,
         scan_ids: Sequence[str | None] | None = None,
         segments: npt.ArrayLike | None = None,
     ) -> list[int]:
-        """Add several places; returns their rows.
-
-        Args:
-            items: a (B, D) descriptor matrix, a (B, N, 3+) scan batch, or a list whose
-                entries are each a scan (N_i, 3+) or a descriptor (D,).
-            poses, timestamps, scan_ids, segments: per-item metadata, as in :meth:`add`.
-        """
-        if isinstance(items, np.ndarray) and items.ndim == 2:
-            descriptors = self._database.check_descriptors(items)
-        elif isinstance(items, np.ndarray) and items.ndim == 3:
-            descriptors = self.describe_batch(items, sources=_names(scan_ids, len(items)))
-        else:
-            names = _names(scan_ids, len(items))
-            descriptors = np.empty((len(items), self.descriptor_dim), dtype=np.float32)
-            scans: list[int] = []
-            for i, item in enumerate(items):
-                if np.asarray(item).ndim == 1:
-                    descriptors[i] = self._as_descriptor(item, names[i])
-                else:
-                    scans.append(i)
-            if scans:
-                descriptors[scans] = self.describe_batch(
-                    [items[i] for i in scans], sources=[names[i] for i in scans]
-                )
-        return self._database.add(
-            descriptors, poses=poses, timestamps=timestamps, scan_ids=scan_ids, segments=segments
+        """Add several raw scans (a list of (N_i, 3+) arrays or one (B, N, 3+)); returns rows."""
+        names = _names(scan_ids, len(scans))
+        descriptors = self.describe_batch(scans, sources=names)
+        signatures = (
+            [self.signature(scans[i], source=names[i]) for i in range(len(scans))]
+            if self.verifies
+            else None
+        )
+        return self.add_descriptors(
+            descriptors,
+            poses=poses,
+            timestamps=timestamps,
+            scan_ids=scan_ids,
+            segments=segments,
+            signatures=signatures,
         )
 
+    def add_descriptor(
+        self,
+        descriptor: npt.ArrayLike,
+        *,
+        pose: npt.ArrayLike | None = None,
+        timestamp: float | None = None,
+        scan_id: str | None = None,
+        segment: int | None = None,
+        signature: PlaceSignature | None = None,
+    ) -> int:
+        """Add one place from its (D,) descriptor; without ``signature`` it is stage-1 only."""
+        vector = np.asarray(descriptor)
+        if vector.ndim != 1:
+            raise ValueError(f"add_descriptor takes one (D,) descriptor, got shape {vector.shape}")
+        return self.add_descriptors(
+            vector[np.newaxis],
+            poses=None if pose is None else _position(pose)[np.newaxis],
+            timestamps=None if timestamp is None else [timestamp],
+            scan_ids=None if scan_id is None else [scan_id],
+            segments=None if segment is None else [segment],
+            signatures=None if signature is None else [signature],
+        )[0]
+
+    def add_descriptors(
+        self,
+        descriptors: npt.ArrayLike,
+        *,
+        poses: npt.ArrayLike | None = None,
+        timestamps: npt.ArrayLike | None = None,
+        scan_ids: Sequence[str | None] | None = None,
+        segments: npt.ArrayLike | None = None,
+        signatures: Sequence[PlaceSignature | None] | None = None,
+    ) -> list[int]:
+        """Add (M, D) descriptors with per-place metadata and optional stage-2 signatures."""
+        matrix = np.asarray(descriptors)
+        if matrix.ndim != 2:
+            raise ValueError(f"add_descriptors takes an (M, D) matrix, got shape {matrix.shape}")
+        return self._database.add(
+            matrix,
+            poses=poses,
+            timestamps=timestamps,
+            scan_ids=scan_ids,
+            segments=segments,
+            signatures=signatures,
+        )
+
+    # ------------------------------------------------------------------ querying
     def query(
         self,
-        points_or_descriptor: PointsOrDescriptor,
+        points: npt.ArrayLike,
+        k: int = 5,
+        *,
+        exclude_recent: int = 0,
+        exclude_recent_s: float | None = None,
+        timestamp: float | None = None,
+        pose: npt.ArrayLike | None = None,
+        max_distance_m: float | None = None,
+        min_similarity: float | None = None,
+        min_score: float | None = None,
+        verify: bool | None = None,
+        register: bool | None = None,
+        source: str = "query",
+    ) -> list[Match]:
+        """The ``k`` best stored places for a raw scan, by decreasing ``score``.
+
+        Args:
+            points: the raw (N, 3+) query scan in its sensor frame.
+            k: at most this many matches.
+            exclude_recent: skip the last N added places (frames).
+            exclude_recent_s: skip places newer than ``timestamp - exclude_recent_s`` seconds
+                (``timestamp`` defaults to the newest stored one); needs stored timestamps.
+            timestamp: the query's time in seconds.
+            pose: the query's position (x, y, z) or pose matrix, for ``max_distance_m``.
+            max_distance_m: search radius around ``pose`` in metres (needs stored poses).
+            min_similarity: stage-1 threshold on the descriptor inner product.
+            min_score: drop matches whose final score is below this.
+            verify: ``None`` runs stage 2 when the database keeps its data; ``True`` requires
+                it; ``False`` answers from stage 1 only.
+            register: estimate ``relative_pose`` by registration for verified matches;
+                default when the database keeps points (needs small_gicp).
+            source: name of the scan for error messages (a file path, a stamp).
+
+        Returns:
+            Matches (possibly fewer than ``k``, or none).
+
+        Raises:
+            IndexMismatchError: ``verify=True`` on a database without stage-2 data.
+            ScanFormatError, EmptyScanError: bad scan.
+        """
+        if verify and not self.verifies:
+            self._database.stage2_contexts([])  # raises, naming the database
+        two_stage = self.verifies if verify is None else verify
+        descriptor = self.describe(points, source=source)
+        filters = {
+            "exclude_recent": exclude_recent,
+            "exclude_recent_s": exclude_recent_s,
+            "timestamp": timestamp,
+            "pose": None if pose is None else _position(pose),
+            "max_distance_m": max_distance_m,
+            "min_similarity": min_similarity,
+        }
+        if not two_stage:
+            matches = self._database.search(descriptor, k, **filters)
+        else:
+            candidates = self._database.search(descriptor, max(k, self.top_k), **filters)
+            matches = self._verified(points, candidates, k, register, source)
+        if min_score is not None:
+            matches = [m for m in matches if m.score >= min_score]
+        return [replace(m, rank=rank) for rank, m in enumerate(matches)]
+
+    def query_descriptor(
+        self,
+        descriptor: npt.ArrayLike,
         k: int = 5,
         *,
         exclude_recent: int = 0,
@@ -281,36 +392,80 @@ class PlaceRecognizer:
         max_distance_m: float | None = None,
         min_similarity: float | None = None,
     ) -> list[Match]:
-        """The ``k`` most similar stored places, best first.
-
-        Args:
-            points_or_descriptor: a raw scan (N, 3+) or its descriptor (D,).
-            k: at most this many matches.
-            exclude_recent: skip the last N added places (frames).
-            exclude_recent_s: skip places newer than ``timestamp - exclude_recent_s`` seconds
-                (``timestamp`` defaults to the newest stored one); needs stored timestamps.
-            timestamp: the query's time in seconds.
-            pose: the query's (x, y, z); with ``max_distance_m`` only places this close count.
-            max_distance_m: search radius around ``pose`` in metres (needs stored poses).
-            min_similarity: acceptance threshold on the inner product (e.g. 0.8).
-
-        Returns:
-            Matches sorted by decreasing similarity (possibly fewer than ``k``, or none).
-        """
-        descriptor = self._as_descriptor(points_or_descriptor, "query")
+        """Stage 1 only: the ``k`` most similar places to a (D,) descriptor (see :meth:`query`)."""
+        vector = np.asarray(descriptor)
+        if vector.ndim != 1:
+            raise ValueError(
+                f"query_descriptor takes one (D,) descriptor, got shape {vector.shape}"
+            )
         return self._database.search(
-            descriptor,
+            vector,
             k,
             exclude_recent=exclude_recent,
             exclude_recent_s=exclude_recent_s,
             timestamp=timestamp,
-            pose=pose,
+            pose=None if pose is None else _position(pose),
             max_distance_m=max_distance_m,
             min_similarity=min_similarity,
         )
 
+    def _verified(
+        self,
+        points: npt.ArrayLike,
+        candidates: list[Match],
+        k: int,
+        register: bool | None,
+        source: str,
+    ) -> list[Match]:
+        """Stage 2: re-rank stage-1 candidates by the calibrated score, with yaw (and pose)."""
+        if not candidates:
+            return []
+        spec = self._database.verification
+        if spec is None:  # a database without stage-2 data: stage 1 stands
+            return candidates[:k]
+        signature = make_signature(points, spec, source=source)
+        contexts, present = self._database.stage2_contexts([m.row for m in candidates])
+        distances, yaws = scan_context_distances(
+            normalize_columns(signature.context), contexts, normalized=True
+        )
+        scored: list[Match] = []
+        for match, has, distance, yaw in zip(candidates, present, distances, yaws, strict=True):
+            if not has:
+                scored.append(match)
+                continue
+            score = stage2_score(match.similarity, float(distance))
+            scored.append(
+                replace(
+                    match,
+                    score=score,
+                    verified=score >= VERIFY_MIN_SCORE,
+                    yaw_deg=float(yaw),
+                    scan_context_distance=float(distance),
+                )
+            )
+        scored.sort(key=lambda m: -m.score)
+        best = scored[:k]
+        if register is None:
+            register = spec.stored_points > 0
+        if register:
+            best = [self._registered(points, m, spec) if m.verified else m for m in best]
+        return best
+
+    def _registered(self, points: npt.ArrayLike, match: Match, spec: VerificationSpec) -> Match:
+        place = self._database.place_points(match.row)
+        if place is None:
+            return match
+        query = voxel_downsample(points, spec.voxel_m, max(spec.stored_points, 1))
+        result = register_scans(query, place, yaw_deg=match.yaw_deg or 0.0, voxel_m=spec.voxel_m)
+        return replace(match, relative_pose=result.transform)
+
+    # ------------------------------------------------------------------ saving / loading
     def save(self, path: str | Path | None = None) -> Path:
-        """Save the database atomically (default: where it was last loaded/saved) -> manifest."""
+        """Save the database atomically (default: where it was last loaded/saved) -> manifest.
+
+        The map folder also receives a copy of the model (``index.model.onnx`` + sidecar), so
+        the folder alone reopens with ``PlaceRecognizer(database=path)``.
+        """
         target = path if path is not None else self._database.path
         if target is None:
             raise ValueError("this database was never saved or loaded: give save() a path")
@@ -326,6 +481,8 @@ class PlaceRecognizer:
             expected_model_sha256=self._model.onnx_sha256,
             expected_dim=self._model.descriptor_dim,
         )
+        # Saves copy the model that actually runs, also when the remembered path is gone.
+        database.model_path = str(self._model.model_path.resolve())
         logger.debug("loaded %d places from %s", len(database), path)
         return database
 
@@ -341,6 +498,16 @@ class PlaceRecognizer:
                 f"the model has {self._model.onnx_sha256}"
             )
         return database
+
+
+def _position(pose: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """(x, y, z) of a position or the translation of a 4x4 / 3x4 pose matrix."""
+    array = np.asarray(pose, dtype=np.float64)
+    if array.shape in ((4, 4), (3, 4)):
+        return np.ascontiguousarray(array[:3, 3])
+    if array.size == 3:
+        return array.reshape(3)
+    raise ValueError(f"pose must be (x, y, z) or a 4x4 / 3x4 pose matrix, got shape {array.shape}")
 
 
 def _names(scan_ids: Sequence[str | None] | None, count: int) -> list[str]:

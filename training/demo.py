@@ -207,11 +207,11 @@ def run_demo(
             method.observe(i, points)
         if is_query[i]:
             t4 = time.perf_counter()
-            matches = recognizer.query(descriptor, k=1, exclude_recent=window)
+            matches = recognizer.query_descriptor(descriptor, k=1, exclude_recent=window)
             timings["query"].append(time.perf_counter() - t4)
             if matches:
                 online_top1[i] = matches[0].row
-        recognizer.add(
+        recognizer.add_descriptor(
             descriptor,
             pose=sequence.positions[i],
             scan_id=path.name,

@@ -14,6 +14,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from ..index import INDEX_TYPES
 from .app import app
 
 index_app = typer.Typer(
@@ -21,12 +22,10 @@ index_app = typer.Typer(
 )
 app.add_typer(index_app, name="index")
 
-_INDEX_TYPES = ("flat", "hnsw", "ivf")  # equal to pnpgap_infer.index.INDEX_TYPES (a test checks)
-
 
 def _check_index_type(value: str | None) -> str | None:
-    if value is not None and value not in _INDEX_TYPES:
-        raise typer.BadParameter(f"unknown index type {value!r}; choose {', '.join(_INDEX_TYPES)}")
+    if value is not None and value not in INDEX_TYPES:
+        raise typer.BadParameter(f"unknown index type {value!r}; choose {', '.join(INDEX_TYPES)}")
     return value
 
 
@@ -62,6 +61,18 @@ def index_build(
     append: bool = typer.Option(
         False, "--append", help="Add to an existing database; resumes: known scans are skipped."
     ),
+    stage2: bool = typer.Option(
+        True,
+        "--stage2/--no-stage2",
+        help="Store a Scan Context per place (2.4 KB) so queries re-rank and verify.",
+    ),
+    keep_points: int = typer.Option(
+        0,
+        "--keep-points",
+        min=0,
+        help="Also keep up to N downsampled points per place (6 B each) for registration "
+        "(relative_pose; needs small_gicp).",
+    ),
     save_every: int = typer.Option(100, "--save-every", min=1, help="Save every N new scans."),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip unreadable/empty scans."),
     threads: int | None = typer.Option(
@@ -78,6 +89,7 @@ def index_build(
     """
     from ..build import build_database
     from ..index import IndexSpec
+    from ..verify.store import VerificationSpec
 
     summary = build_database(
         scans,
@@ -87,6 +99,7 @@ def index_build(
         format=format,
         topic=topic,
         index_spec=IndexSpec(index_type=index_type) if index_type is not None else None,
+        verification=VerificationSpec(stored_points=keep_points) if stage2 else False,
         append=append,
         save_every=save_every,
         skip_bad=skip_bad,
@@ -122,7 +135,15 @@ def query(
     k: int = typer.Option(5, "-k", "--top-k", min=1, help="Number of matches."),
     format: str | None = typer.Option(None, "--format", help="Reader: bin, npy, pcd, ply."),
     min_similarity: float | None = typer.Option(
-        None, "--min-similarity", help="Drop matches below this inner product."
+        None, "--min-similarity", help="Stage 1: drop candidates below this inner product."
+    ),
+    min_score: float | None = typer.Option(
+        None, "--min-score", help="Drop matches whose final score (0..1) is below this."
+    ),
+    verify: bool | None = typer.Option(
+        None,
+        "--verify/--no-verify",
+        help="Stage 2 (default: when the database stores it; --verify requires it).",
     ),
     threads: int | None = typer.Option(
         None, "--threads", callback=_check_threads, help="onnxruntime intra-op threads."
@@ -140,25 +161,34 @@ def query(
     from ..recognizer import PlaceRecognizer
 
     points = read_scan(scan, format)
-    recognizer = PlaceRecognizer.from_database(db, model, threads=threads)
-    descriptor = recognizer.describe(points, source=str(scan))
-    matches = recognizer.query(descriptor, k, min_similarity=min_similarity)
+    recognizer = PlaceRecognizer(model, db, threads=threads)
+    matches = recognizer.query(
+        points,
+        k,
+        min_similarity=min_similarity,
+        min_score=min_score,
+        verify=verify,
+        source=str(scan),
+    )
     if as_json:
         _print_json([match.to_dict() for match in matches])
         return
-    table = Table(title=f"{scan} vs {db} ({len(recognizer)} places)")
-    for column in ("rank", "scan id", "similarity", "distance", "pose (x, y, z)", "time (s)"):
+    stages = "two stages" if recognizer.verifies and verify is not False else "stage 1 only"
+    table = Table(title=f"{scan} vs {db} ({len(recognizer)} places, {stages})")
+    columns = ("rank", "scan id", "score", "verified", "yaw (deg)", "similarity", "pose (x, y, z)")
+    for column in columns:
         table.add_column(column, justify="left" if column in ("scan id",) else "right")
     for match in matches:
         pose = "-" if match.pose is None else ", ".join(f"{v:.2f}" for v in match.pose)
-        stamp = "-" if match.timestamp is None else f"{match.timestamp:.3f}"
+        yaw = "-" if match.yaw_deg is None else f"{match.yaw_deg:.0f}"
         table.add_row(
             str(match.rank),
             match.scan_id,
+            f"{match.score:.3f}",
+            "yes" if match.verified else "no",
+            yaw,
             f"{match.similarity:.4f}",
-            f"{match.distance:.4f}",
             pose,
-            stamp,
         )
     Console().print(table)
 

@@ -46,13 +46,15 @@ class ScanContextConfig:
     Attributes:
         num_rings: radial bins (the paper uses 20).
         num_sectors: azimuth bins (the paper uses 60, i.e. 6 degrees each).
-        max_range_m: points farther than this in the xy plane are ignored.
+        max_range_m: points farther than this in the xy plane are ignored. The paper uses
+            80 m; 50 m gave the higher recall@1 on held-out synthetic orchards (0.931/0.936
+            exhaustive vs 0.913/0.926 at 80 m, orchard/cherry seeds 7001/7002).
         min_points: fewer finite points within range is an :class:`EmptyScanError`.
     """
 
     num_rings: int = 20
     num_sectors: int = 60
-    max_range_m: float = 80.0
+    max_range_m: float = 50.0
     min_points: int = 1
 
     def __post_init__(self) -> None:

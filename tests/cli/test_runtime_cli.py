@@ -11,7 +11,6 @@ import pytest
 from typer.testing import CliRunner
 
 from pnpgap_infer.cli import app
-from pnpgap_infer.cli.runtime_cmds import _INDEX_TYPES
 from pnpgap_infer.index import INDEX_TYPES
 
 pytest.importorskip("onnx")
@@ -182,4 +181,5 @@ def test_bad_option_values_are_usage_errors(scan_folder: Path, tmp_path: Path) -
     assert code == 2 and "unknown index type 'lsh'" in out
     code, out = invoke("query", "a.bin", "--db", "x.faiss", "-k", "0")
     assert code == 2
-    assert _INDEX_TYPES == INDEX_TYPES
+    code, out = invoke("index", "build", str(scan_folder), "--db", "x.faiss", "--index-type", "x")
+    assert code == 2 and all(name in out for name in INDEX_TYPES)

@@ -132,7 +132,18 @@ def test_save_replaces_generations_and_keeps_one(tmp_path: Path) -> None:
     manifest = database.save(path)
     assert manifest == tmp_path / "map" / "index.json"
     names = sorted(p.name for p in manifest.parent.iterdir())
-    assert names == ["index.g000002.faiss", "index.g000002.ids", "index.g000002.npz", "index.json"]
+    assert names == [
+        "index.faiss",
+        "index.g000002.faiss",
+        "index.g000002.ids",
+        "index.g000002.npz",
+        "index.json",
+    ]
+    # The name the user gave is a real FAISS index: the current generation, linked atomically.
+    import faiss
+
+    assert path.resolve() == (manifest.parent / "index.g000002.faiss").resolve()
+    assert faiss.read_index(str(path)).ntotal == 11
     facts = json.loads(manifest.read_text())
     assert facts["count"] == 11 and facts["descriptor_dim"] == DIM
     assert facts["model_onnx_sha256"] == HASH_A and facts["index_type"] == "flat"
@@ -295,7 +306,11 @@ def test_a_crash_at_any_point_of_save_leaves_a_loadable_database(
     assert loaded.search(unit_rows(20)[4], k=1)[0].row == 4
     # the next save cleans up whatever the crash left behind
     loaded.save(path)
-    assert len([p for p in tmp_path.iterdir() if p.name != "index.json"]) == 3
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name != "index.json")
+    assert len(left) == 4 and "index.faiss" in left, left
+    import faiss
+
+    assert faiss.read_index(str(path)).ntotal == len(loaded)
 
 
 # ---------------------------------------------------------------- threads

@@ -137,7 +137,7 @@ def test_search_exhaustive_and_ring_key_prefilter() -> None:
 def test_bad_input_is_one_clear_error() -> None:
     with pytest.raises(ScanFormatError, match=r"my.bin.*\(N, 3\+\)"):
         scan_context(np.zeros((10, 2)), source="my.bin")
-    with pytest.raises(EmptyScanError, match=r"within 80\.0 m"):
+    with pytest.raises(EmptyScanError, match=r"within 50\.0 m"):
         scan_context(np.full((5, 3), 500.0))
     with pytest.raises(ValueError, match="share one"):
         scan_context_distances(np.zeros((20, 60)), np.zeros((3, 20, 30)))
