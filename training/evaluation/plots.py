@@ -139,7 +139,7 @@ def plot_trajectory_matches(
     Args:
         positions: (N, 3) scan positions in metres (x, y used).
         segments: (N,) labels or ``None``.
-        result: the result of :func:`~pnpgap_infer.evaluation.evaluate_place_recognition` on
+        result: the result of :func:`~pnpgap.training.evaluation.evaluate_place_recognition` on
             these positions (with its per-query matches).
         path: output PNG.
         title: figure title.

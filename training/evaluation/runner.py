@@ -175,7 +175,7 @@ def evaluate_sequence(
         embedder: the model.
         window_frames: W; ``None`` = the sequence's own (synthetic sequences state one) or 600.
         radius_m, top_k, use_segments: protocol settings, see
-            :func:`~pnpgap_infer.evaluation.protocol.evaluate_place_recognition`.
+            :func:`~pnpgap.training.evaluation.protocol.evaluate_place_recognition`.
         batch_size: scans per model call.
         show_progress: progress bar while embedding.
         descriptors: precomputed (N, D) descriptors (skips embedding).
