@@ -69,6 +69,7 @@ from ._index_files import (
 from ._index_memory import NO_SEGMENT, MetadataColumns, ReadWriteLock, as_column
 from .contract import DESCRIPTOR_DIM, METRIC
 from .errors import IndexMismatchError, ModelContractError
+from .hints import needs
 from .verify.score import stage1_score
 from .verify.store import PlaceSignature, SignatureStore, VerificationSpec
 
@@ -89,7 +90,7 @@ logger = logging.getLogger(__name__)
 INDEX_TYPES = ("flat", "hnsw", "ivf")
 _EXTENSIONS = {"faiss": "faiss", "ids": "ids", "metadata": "npz", "signatures": "sig.npz"}
 UNIT_NORM_TOLERANCE = 1e-3  # fp16 models give norms within ~1e-4; anything further is a bug
-_FAISS_HINT = "the place database needs faiss: pip install faiss-cpu"
+_FAISS_HINT = needs("the place database", "faiss", packages=["faiss-cpu"])
 
 
 def _faiss() -> Any:
