@@ -37,11 +37,12 @@ def test_sensor_route_and_randomize_reach_the_sequence(tmp_path: Path) -> None:
 def test_preview_writes_one_png_per_preset(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     result = CliRunner().invoke(
-        app, ["synth", "--preview", str(tmp_path), "--preset", "vineyard", "--json"]
+        app,
+        ["synth", "--preview", str(tmp_path), "--preset", "cherry", "--sensor", "vlp-16", "--json"],
     )
     assert result.exit_code == 0, result.output
-    png = tmp_path / "vineyard.png"
-    assert json.loads(result.stdout) == {"previews": {"vineyard": str(png)}}
+    png = tmp_path / "cherry.png"
+    assert json.loads(result.stdout) == {"previews": {"cherry": str(png)}}
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert 10_000 < png.stat().st_size < 150_000
     assert not list(tmp_path.glob(".*"))  # no temporary file left behind
