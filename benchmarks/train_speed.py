@@ -4,7 +4,9 @@
 for two configurations on the same sequences, the same machine and the same thread count:
 
 * ``before``: the preset with ``CPU_SMALL_BEFORE`` on top (cpu-small as the shipped model was
-  trained: every tuple brings 3 mined negatives, float32 cache, shuffled points, 8 tuples/step);
+  trained: every tuple brings 3 mined negatives, float32 cache, shuffled points, 8 tuples/step,
+  torch's default AdamW kernel), and the backbone's ReLUs out of place as they were then
+  (in place is bit-identical, see :class:`pnpgap.training.models.pgap_net.PointwiseMLP`);
 * ``after``: the preset as it is now.
 
 Steps of the two alternate in rounds (``steps`` of one, then ``steps`` of the other, ``rounds``
@@ -124,6 +126,7 @@ def _variant(
     compiled: bool,
     show_progress: bool,
 ) -> _Variant:
+    """Build one variant; "before" also gets the out-of-place ReLUs of the earlier code."""
     import torch
     from pnpgap.training.checkpoint import build_place_model
     from pnpgap.training.config import load_config
@@ -152,6 +155,10 @@ def _variant(
     model = build_place_model(
         mc.kind, mc.descriptor_hparams(), dataset.num_classes, slc=mc.slc, slc_hidden=mc.slc_hidden
     )
+    if name == "before":
+        for module in model.modules():
+            if isinstance(module, torch.nn.ReLU):
+                module.inplace = False
     net = torch.compile(model, dynamic=True) if compiled else model
     optimizer = build_optimizer(model, resolved)
     rng = np.random.default_rng(tc.seed)

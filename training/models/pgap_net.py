@@ -35,7 +35,9 @@ class PointwiseMLP(nn.Module):
             layers += [
                 nn.Linear(width_in, width_out),
                 nn.BatchNorm1d(width_out, eps=BN_EPS, momentum=BN_MOMENTUM),
-                nn.ReLU(),
+                # In place: BatchNorm's backward needs its input, not its output, so the ReLU
+                # may overwrite it; bit-identical results, one (P, width) buffer less per layer.
+                nn.ReLU(inplace=True),
             ]
         self.layers = nn.Sequential(*layers)
 
