@@ -47,6 +47,8 @@ logger = logging.getLogger(__name__)
 
 #: Seed of the demo field: never used for the default model's training or validation data.
 DEMO_SEED = 2026
+#: Row name of the runtime's own two-stage answers (``PlaceRecognizer.query`` on raw scans).
+PIPELINE_NAME = "pnpgap (default pipeline)"
 
 
 @dataclass(frozen=True)
@@ -56,7 +58,8 @@ class BaselineScore:
     Attributes:
         result: the recall protocol's figures.
         pr: precision-recall over every scan.
-        ms_per_query: describing one scan plus searching (median-free mean, ms).
+        ms_per_query: the time of one query (the pipeline: median of ``query``; Scan Context:
+            mean describe plus search), in ms.
     """
 
     result: RetrievalResult
@@ -83,7 +86,8 @@ class DemoResult:
             protocol's exhaustive top-1 (1.0 expected: same maths, two code paths).
         precision_recall: the model's loop-closure precision-recall over every scan.
         top1: every scan's labelled top-1 (for the similarity histogram).
-        baselines: name -> the same figures for Scan Context (prefilter and exhaustive).
+        baselines: name -> the same figures for the runtime's two-stage query on raw scans
+            (:data:`PIPELINE_NAME`, always) and Scan Context (prefilter and exhaustive).
         files: name -> written path (sequence, database, figures).
     """
 
@@ -181,7 +185,13 @@ def run_demo(
     preprocess = recognizer.model.preprocess
     descriptors = np.empty((len(sequence), recognizer.descriptor_dim), dtype=np.float32)
     online_top1: dict[int, int] = {}
-    timings: dict[str, list[float]] = {"read": [], "preprocess": [], "descriptor": [], "query": []}
+    timings: dict[str, list[float]] = {
+        "read": [],
+        "preprocess": [],
+        "descriptor": [],
+        "query": [],
+        "pipeline": [],
+    }
     contexts = [ScanContextMethod(), ScanContextMethod(candidates=None)] if baselines else []
     for method in contexts:
         method.start(len(sequence), sequence.positions, window)
@@ -191,6 +201,9 @@ def run_demo(
         total=len(sequence),
         show_progress=show_progress,
     )
+    depth = ranking_depth(len(sequence), 25)
+    pipeline_rows = np.full((len(sequence), depth), -1, dtype=np.int64)
+    pipeline_scores = np.full((len(sequence), depth), -np.inf)
     for i, path in scans:
         t0 = time.perf_counter()
         points = read_scan(path)
@@ -211,8 +224,16 @@ def run_demo(
             timings["query"].append(time.perf_counter() - t4)
             if matches:
                 online_top1[i] = matches[0].row
-        recognizer.add_descriptor(
-            descriptor,
+        if i - window > 0:
+            # The robot's own call on the raw scan: both stages with the default settings.
+            t5 = time.perf_counter()
+            answers = recognizer.query(points, k=depth, exclude_recent=window)
+            timings["pipeline"].append(time.perf_counter() - t5)
+            pipeline_rows[i, : len(answers)] = [m.row for m in answers]
+            pipeline_scores[i, : len(answers)] = [m.score for m in answers]
+        # add() on the raw scan keeps the place's stage-2 data beside its descriptor.
+        recognizer.add(
+            points,
             pose=sequence.positions[i],
             scan_id=path.name,
             segment=int(sequence.segments[i]),
@@ -236,9 +257,29 @@ def run_demo(
     )
     model_pr = precision_recall(top1)
     scores = {
-        method.name: _score_baseline(method, sequence.positions, sequence.segments, queries)
-        for method in contexts
+        PIPELINE_NAME: _score_ranked(
+            every_scan,
+            pipeline_rows[every_scan],
+            pipeline_scores[every_scan],
+            sequence.positions,
+            sequence.segments,
+            queries,
+            window,
+            _median_ms(timings["pipeline"]),
+        )
     }
+    for method in contexts:
+        ranked, method_scores = method.ranked(every_scan, depth)
+        scores[method.name] = _score_ranked(
+            every_scan,
+            ranked,
+            method_scores,
+            sequence.positions,
+            sequence.segments,
+            queries,
+            window,
+            method.timing()["ms_per_query"],
+        )
     files: dict[str, Path] = {"sequence": sequence_dir, "database": database_path}
     if plots:
         files.update(_draw(out_dir, sequence.positions, sequence.segments, result))
@@ -261,23 +302,24 @@ def run_demo(
     )
 
 
-def _score_baseline(
-    method: ScanContextMethod,
+def _score_ranked(
+    every_scan: npt.NDArray[np.int64],
+    ranked: npt.NDArray[np.int64],
+    scores: npt.NDArray[np.float64],
     positions: npt.NDArray[np.float64],
     segments: npt.NDArray[np.int32],
     queries: EvalGroundTruth,
+    window: int,
+    ms_per_query: float,
 ) -> BaselineScore:
-    """The protocol and precision-recall for one baseline that has observed the field."""
-    window = method.window_frames
-    every_scan = every_scan_queries(len(positions), window)
-    ranked, scores = method.ranked(every_scan, ranking_depth(len(positions), 25))
+    """The protocol and precision-recall of one method's ranked answers to every scan."""
     result = evaluate_ranked_lists(
         every_scan, ranked, positions, segments, queries, window_frames=window
     )
     top1 = label_top1(
         positions, segments, every_scan, ranked[:, 0], scores[:, 0], window_frames=window
     )
-    return BaselineScore(result, precision_recall(top1), method.timing()["ms_per_query"])
+    return BaselineScore(result, precision_recall(top1), ms_per_query)
 
 
 def _top1_agreement(result: RetrievalResult, online_top1: dict[int, int]) -> float:

@@ -37,7 +37,11 @@ def test_demo_builds_map_scores_queries_and_draws(tiny_onnx_model: Path, tmp_pat
     pr = outcome.precision_recall
     assert pr is not None and pr.num_queries == outcome.num_scans - outcome.window_frames - 1
     assert 0.0 <= pr.recall_at_precision[1.0] <= pr.recall_at_precision[0.95] <= 1.0
-    assert set(outcome.baselines) == {"Scan Context", "Scan Context (exhaustive)"}
+    assert set(outcome.baselines) == {
+        "pnpgap (default pipeline)",
+        "Scan Context",
+        "Scan Context (exhaustive)",
+    }
     for score in outcome.baselines.values():
         assert score.result.num_queries == outcome.result.num_queries
         assert 0.0 <= score.pr.f1_max <= 1.0 and score.ms_per_query > 0
