@@ -47,7 +47,7 @@ class GateConfig:
             (``None``: no odometry prior).
     """
 
-    min_score: float = 0.8
+    min_score: float = 0.7
     consecutive: int = 2
     agree_distance_m: float = 5.0
     agree_rows: int = 10
@@ -81,7 +81,7 @@ class GateConfig:
         return cls(**{key: values[key] for key in known if key in values})
 
 
-_NOTES = {"measured_on", "recall_at_95_precision", "precision", "top_k"}
+_NOTES = {"measured_on", "precision", "recall", "top_k"}
 
 
 class LoopClosureGate:

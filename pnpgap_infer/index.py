@@ -89,6 +89,7 @@ logger = logging.getLogger(__name__)
 
 INDEX_TYPES = ("flat", "hnsw", "ivf")
 _EXTENSIONS = {"faiss": "faiss", "ids": "ids", "metadata": "npz", "signatures": "sig.npz"}
+_SINGLE_THREAD_MAX_PLACES = 200_000
 UNIT_NORM_TOLERANCE = 1e-3  # fp16 models give norms within ~1e-4; anything further is a bug
 _FAISS_HINT = needs("the place database", "faiss", packages=["faiss-cpu"])
 
@@ -458,6 +459,57 @@ class PlaceDatabase:
             ModelContractError: bad descriptor.
             ValueError: bad arguments, or a filter whose metadata is missing.
         """
+        similarities, rows = self.search_rows(
+            descriptor,
+            k,
+            exclude_recent=exclude_recent,
+            exclude_recent_s=exclude_recent_s,
+            timestamp=timestamp,
+            pose=pose,
+            max_distance_m=max_distance_m,
+            min_similarity=min_similarity,
+        )
+        return [
+            self.match_at(int(row), float(similarity), rank=rank)
+            for rank, (similarity, row) in enumerate(zip(similarities, rows, strict=True))
+        ]
+
+    def search_rows(
+        self,
+        descriptor: npt.ArrayLike,
+        k: int = 5,
+        *,
+        exclude_recent: int = 0,
+        exclude_recent_s: float | None = None,
+        timestamp: float | None = None,
+        pose: npt.ArrayLike | None = None,
+        max_distance_m: float | None = None,
+        min_similarity: float | None = None,
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+        """Like :meth:`search`, but only ``(similarities, rows)`` arrays, best first.
+
+        For callers that re-rank many candidates and build :class:`Match` objects for a few
+        (:meth:`match_at`).
+
+        Args:
+            descriptor: (D,) unit descriptor of the query.
+            k: at most this many matches.
+            exclude_recent: ignore the last N added places (the robot's own recent frames).
+            exclude_recent_s: ignore places newer than ``timestamp - exclude_recent_s``
+                (needs timestamps on every place).
+            timestamp: the query's time in seconds; default the newest stored timestamp.
+            pose: the query's (x, y, z), needed by ``max_distance_m``.
+            max_distance_m: only places within this many metres of ``pose`` (places without
+                a pose are skipped).
+            min_similarity: drop matches whose similarity is below this.
+
+        Returns:
+            Up to ``k`` matches; an empty list when nothing qualifies.
+
+        Raises:
+            ModelContractError: bad descriptor.
+            ValueError: bad arguments, or a filter whose metadata is missing.
+        """
         query = self.check_descriptors(descriptor)
         if query.shape[0] != 1:
             raise ValueError(f"search takes one descriptor, got {query.shape[0]}")
@@ -476,10 +528,13 @@ class PlaceDatabase:
                 exclude_recent, exclude_recent_s, timestamp, pose, max_distance_m
             )
             if allowed is None or (isinstance(allowed, np.ndarray) and not allowed.any()):
-                return []
+                return np.empty(0, np.float32), np.empty(0, np.int64)
             stop = allowed if isinstance(allowed, int) else int(allowed.sum())
             similarities, rows = self._search(query, min(k, stop), allowed)
-            return self._matches(similarities, rows, min_similarity)
+        keep = rows >= 0
+        if min_similarity is not None:
+            keep &= similarities >= min_similarity
+        return similarities[keep], rows[keep]
 
     def _search(
         self, query: npt.NDArray[np.float32], k: int, allowed: int | npt.NDArray[np.bool_]
@@ -501,39 +556,32 @@ class PlaceDatabase:
             params = faiss.SearchParameters()
         if selector is not None:
             params.sel = selector
+        if self._index.ntotal <= _SINGLE_THREAD_MAX_PLACES:
+            # One query: OpenMP start-up costs more than the scan itself (12 ms on 2 threads vs
+            # 1.7 ms on one at 10k places, measured). The setting is the calling thread's.
+            faiss.omp_set_num_threads(1)
         similarities, rows = self._index.search(query, k, params=params)
         del keep_alive  # the bitmap must outlive the search call above
         return similarities[0], rows[0]
 
-    def _matches(
-        self,
-        similarities: npt.NDArray[np.float32],
-        rows: npt.NDArray[np.int64],
-        min_similarity: float | None,
-    ) -> list[Match]:
-        matches: list[Match] = []
-        for similarity, row in zip(similarities.tolist(), rows.tolist(), strict=True):
-            if row < 0 or (min_similarity is not None and similarity < min_similarity):
-                continue
+    def match_at(self, row: int, similarity: float, *, rank: int = 0) -> Match:
+        """The :class:`Match` of a stored row with the given similarity (stage-1 score)."""
+        with self._lock.read():
             pose = self._columns.poses[row]
             stamp = float(self._columns.timestamps[row])
             segment = int(self._columns.segments[row])
-            matches.append(
-                Match(
-                    rank=len(matches),
-                    row=row,
-                    scan_id=self._ids[row],
-                    similarity=float(similarity),
-                    distance=math.sqrt(max(0.0, 2.0 - 2.0 * float(similarity))),
-                    pose=None
-                    if np.isnan(pose).any()
-                    else (float(pose[0]), float(pose[1]), float(pose[2])),
-                    timestamp=None if math.isnan(stamp) else stamp,
-                    segment=None if segment == NO_SEGMENT else segment,
-                    score=stage1_score(float(similarity)),
-                )
-            )
-        return matches
+            scan_id = self._ids[row]
+        return Match(
+            rank=rank,
+            row=row,
+            scan_id=scan_id,
+            similarity=similarity,
+            distance=math.sqrt(max(0.0, 2.0 - 2.0 * similarity)),
+            pose=None if np.isnan(pose).any() else (float(pose[0]), float(pose[1]), float(pose[2])),
+            timestamp=None if math.isnan(stamp) else stamp,
+            segment=None if segment == NO_SEGMENT else segment,
+            score=stage1_score(similarity),
+        )
 
     def stage2_contexts(
         self, rows: Sequence[int]

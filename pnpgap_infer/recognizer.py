@@ -42,7 +42,13 @@ from .preprocess import preprocess_scan
 from .runtime import DescriptorModel
 from .verify.registration import register_scans
 from .verify.scan_context import normalize_columns, scan_context_distances
-from .verify.score import VERIFY_MIN_SCORE, stage2_score
+from .verify.score import (
+    STAGE2_BIAS,
+    STAGE2_SIMILARITY_WEIGHT,
+    STAGE2_SLOPE,
+    VERIFY_MIN_SCORE,
+    stage1_score,
+)
 from .verify.store import PlaceSignature, VerificationSpec, make_signature, voxel_downsample
 
 __all__ = ["DEFAULT_TOP_K", "Match", "PlaceRecognizer"]
@@ -374,8 +380,10 @@ class PlaceRecognizer:
         if not two_stage:
             matches = self._database.search(descriptor, k, **filters)
         else:
-            candidates = self._database.search(descriptor, max(k, self.top_k), **filters)
-            matches = self._verified(points, candidates, k, register, source)
+            similarities, rows = self._database.search_rows(
+                descriptor, max(k, self.top_k), **filters
+            )
+            matches = self._verified(points, similarities, rows, k, register, source)
         if min_score is not None:
             matches = [m for m in matches if m.score >= min_score]
         return [replace(m, rank=rank) for rank, m in enumerate(matches)]
@@ -412,39 +420,42 @@ class PlaceRecognizer:
     def _verified(
         self,
         points: npt.ArrayLike,
-        candidates: list[Match],
+        similarities: npt.NDArray[np.float32],
+        rows: npt.NDArray[np.int64],
         k: int,
         register: bool | None,
         source: str,
     ) -> list[Match]:
         """Stage 2: re-rank stage-1 candidates by the calibrated score, with yaw (and pose)."""
-        if not candidates:
-            return []
         spec = self._database.verification
-        if spec is None:  # a database without stage-2 data: stage 1 stands
-            return candidates[:k]
+        if not len(rows) or spec is None:
+            pairs = zip(similarities[:k].tolist(), rows[:k].tolist(), strict=True)
+            return [self._database.match_at(row, similarity) for similarity, row in pairs]
         signature = make_signature(points, spec, source=source)
-        contexts, present = self._database.stage2_contexts([m.row for m in candidates])
+        contexts, present = self._database.stage2_contexts(rows)
         distances, yaws = scan_context_distances(
             normalize_columns(signature.context), contexts, normalized=True
         )
-        scored: list[Match] = []
-        for match, has, distance, yaw in zip(candidates, present, distances, yaws, strict=True):
-            if not has:
-                scored.append(match)
-                continue
-            score = stage2_score(match.similarity, float(distance))
-            scored.append(
-                replace(
+        sims = similarities.astype(np.float64)
+        evidence = STAGE2_SIMILARITY_WEIGHT * sims - distances
+        # Places without a signature keep their stage-1 score; they rank by it.
+        scores = np.where(present, _sigmoid(STAGE2_BIAS + STAGE2_SLOPE * evidence), 0.0)
+        missing = np.flatnonzero(~present)
+        for i in missing:
+            scores[i] = stage1_score(float(sims[i]))
+        order = np.argsort(-scores, kind="stable")[:k]
+        best: list[Match] = []
+        for i in order:
+            match = self._database.match_at(int(rows[i]), float(sims[i]))
+            if present[i]:
+                match = replace(
                     match,
-                    score=score,
-                    verified=score >= VERIFY_MIN_SCORE,
-                    yaw_deg=float(yaw),
-                    scan_context_distance=float(distance),
+                    score=float(scores[i]),
+                    verified=bool(scores[i] >= VERIFY_MIN_SCORE),
+                    yaw_deg=float(yaws[i]),
+                    scan_context_distance=float(distances[i]),
                 )
-            )
-        scored.sort(key=lambda m: -m.score)
-        best = scored[:k]
+            best.append(match)
         if register is None:
             register = spec.stored_points > 0
         if register:
@@ -498,6 +509,10 @@ class PlaceRecognizer:
                 f"the model has {self._model.onnx_sha256}"
             )
         return database
+
+
+def _sigmoid(values: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    return np.asarray(0.5 * (1.0 + np.tanh(0.5 * values)))
 
 
 def _position(pose: npt.ArrayLike) -> npt.NDArray[np.float64]:

@@ -183,3 +183,27 @@ def test_bad_option_values_are_usage_errors(scan_folder: Path, tmp_path: Path) -
     assert code == 2
     code, out = invoke("index", "build", str(scan_folder), "--db", "x.faiss", "--index-type", "x")
     assert code == 2 and all(name in out for name in INDEX_TYPES)
+
+
+def test_query_json_prints_score_verified_relative_pose_and_info_tells_stages(
+    scan_folder: Path, tmp_path: Path
+) -> None:
+    scan = sorted(scan_folder.iterdir())[0]
+    db = tmp_path / "map" / "index.faiss"
+    code, out = invoke("index", "build", str(scan_folder), "--db", str(db), "--json")
+    assert code == 0, out
+    code, out = invoke("query", str(scan), "--db", str(db), "-k", "2", "--json")
+    assert code == 0, out
+    matches = json.loads(out)
+    assert matches[0]["scan_id"].endswith(scan.name) and matches[0]["verified"] is True
+    assert 0.0 <= matches[0]["score"] <= 1.0 and matches[0]["yaw_deg"] == 0.0
+    assert "relative_pose" in matches[0] and matches[0]["relative_pose"] is None
+    code, out = invoke("info", str(db), "--json")
+    assert code == 0 and json.loads(out)["queries"].startswith("two-stage")
+    old = tmp_path / "old" / "index.faiss"
+    code, out = invoke("index", "build", str(scan_folder), "--db", str(old), "--no-stage2")
+    assert code == 0, out
+    code, out = invoke("info", str(old), "--json")
+    assert "stage 1 only" in json.loads(out)["queries"]
+    code, out = invoke("query", str(scan), "--db", str(old), "--verify")
+    assert code == 1 and str(old) in out
