@@ -68,3 +68,29 @@ def test_trajectory_matches_png(tmp_path: Path, two_rows: tuple) -> None:
 def test_empty_mapping_is_an_error(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="at least one"):
         plot_recall_curves({}, tmp_path / "x.png")
+
+
+def test_precision_recall_and_score_histogram_pngs(tmp_path: Path) -> None:
+    from pnpgap.training.evaluation.plots import plot_precision_recall, plot_score_histogram
+    from pnpgap.training.evaluation.precision_recall import Top1Matches, precision_recall
+
+    rng = np.random.default_rng(0)
+    is_true = rng.random(200) < 0.5
+    has_revisit = is_true | (rng.random(200) < 0.3)
+    scores = np.where(is_true, 0.9, 0.7) + rng.normal(0, 0.05, 200)
+    matches = Top1Matches(
+        query_indices=np.arange(200, dtype=np.int64),
+        top1_indices=np.zeros(200, dtype=np.int64),
+        scores=scores,
+        is_true=is_true,
+        has_revisit=has_revisit,
+    )
+    pr = precision_recall(matches)
+    curve = plot_precision_recall({"a": pr}, tmp_path / "pr.png")
+    histogram = plot_score_histogram(matches, tmp_path / "scores.png")
+    assert curve.read_bytes()[:8] == PNG_MAGIC and histogram.read_bytes()[:8] == PNG_MAGIC
+    with pytest.raises(ValueError, match="at least one"):
+        plot_precision_recall({}, tmp_path / "none.png")
+    groups = matches.split_scores()
+    assert len(groups["true"]) == int(is_true.sum())
+    assert len(groups["false (no revisit)"]) == int((~has_revisit).sum())
