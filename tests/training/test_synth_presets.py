@@ -24,7 +24,7 @@ from pnpgap.training.synth import (
 )
 from pnpgap.training.synth.lidar import rosette_directions
 from pnpgap.training.synth.trajectory import plan_trajectory
-from pnpgap.training.synth.world import FOLIAGE, METAL, PLASTIC, TRUNK, WOOD
+from pnpgap.training.synth.world import CLOTH, FOLIAGE, METAL, PLASTIC, TRUNK, WOOD
 
 SPINNING = [name for name, spec in SENSORS.items() if spec.model.pattern == "spinning"]
 
@@ -156,6 +156,23 @@ def test_missing_tree_fraction() -> None:
         for p in (full, gappy)
     ]
     assert abs(count[1] / count[0] - 0.7) < 0.05
+
+
+def test_people_and_vehicles_come_and_go_between_revisits() -> None:
+    world = build_world(PRESETS["citrus-hedgerow"], 3, np.random.default_rng(2))
+    assert len(world.cylinder_window) == len(world.cylinders)
+    assert len(world.box_window) == len(world.boxes)
+    people = world.cylinder_material == CLOTH
+    assert people.sum() == 2 * PRESETS["citrus-hedgerow"].people  # body and head each
+    coming = people & (world.cylinder_window[:, 0] > 0)
+    assert coming.any()
+    start, stop = world.cylinder_window[np.flatnonzero(coming)[0]]
+    before, during = world.at_time(start / 2), world.at_time((start + stop) / 2)
+    assert (during.cylinder_material == CLOTH).sum() > (before.cylinder_material == CLOTH).sum()
+    trunks = (world.cylinder_material == TRUNK).sum()
+    assert (before.cylinder_material == TRUNK).sum() == trunks  # the field itself stays
+    assert world.at_time(None) is world
+    assert build_world(PRESETS["orchard"], 2, np.random.default_rng(0)).cylinder_window.size == 0
 
 
 def test_slope_is_in_the_terrain_and_the_robot_follows_it() -> None:

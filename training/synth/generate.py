@@ -309,6 +309,7 @@ def generate_sequence(
             roll=float(trajectory.roll[index]),
             pitch=float(trajectory.pitch[index]),
             frame_index=int(trajectory.frame_index[index]),
+            time_fraction=index / max(len(trajectory) - 1, 1),
         )
         write_scan_bin(scan_dir / scan_file_name(index), points)
         total_points += len(points)

@@ -437,16 +437,20 @@ def simulate_scan(
     roll: float = 0.0,
     pitch: float = 0.0,
     frame_index: int = 0,
+    time_fraction: float | None = None,
 ) -> npt.NDArray[np.float32]:
     """One frame from a robot at (x, y) heading ``yaw`` (radians, world frame).
 
     ``roll``/``pitch`` (radians, small) tilt the sensor as bumps on grass do; the mount pitch of
     ``model`` adds to ``pitch``. Points stay in the (tilted) sensor frame, as a real driver
-    delivers them. ``frame_index`` places a rosette frame on its never-repeating pattern.
+    delivers them. ``frame_index`` places a rosette frame on its never-repeating pattern;
+    ``time_fraction`` (0-1 through the sequence) keeps only the people and vehicles there then
+    (``None``: everything).
 
     Returns:
         (N, 4) float32 x, y, z, intensity in the sensor frame (x forward, z up).
     """
+    world = world.at_time(time_fraction)
     if model.mount_pitch_deg:
         pitch = pitch + float(np.deg2rad(model.mount_pitch_deg))
     origin = np.array([x, y, float(world.ground_height(x, y)) + model.mount_height_m])

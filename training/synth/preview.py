@@ -113,6 +113,7 @@ def write_preview(config: SynthConfig, path: str | Path, *, max_points: int = 12
         roll=float(trajectory.roll[pose]),
         pitch=float(trajectory.pitch[pose]),
         frame_index=int(trajectory.frame_index[pose]),
+        time_fraction=pose / max(len(trajectory) - 1, 1),
     )
     shown = points
     if len(points) > max_points:

@@ -9,7 +9,7 @@ which is exactly what makes horticultural place recognition ambiguous.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from itertools import pairwise
 
 import numpy as np
@@ -54,6 +54,9 @@ class World:
         slope: (2,) ``dz/dx, dz/dy`` of the terrain plane under the undulation.
         shell_slope: (S,) ``dz/dx`` of each tunnel shell's axis (empty: level shells).
         roughness_m: height scale of grass tufts and clods on the ground.
+        cylinder_window: (M, 2) or empty: the part of the sequence (fractions 0-1 of its scans)
+            in which each cylinder is there; people and vehicles come and go between revisits.
+        box_window: (K, 2) or empty: the same for the boxes.
     """
 
     preset: FieldPreset
@@ -77,6 +80,33 @@ class World:
     slope: FloatArray = field(default_factory=lambda: np.zeros(2))
     shell_slope: FloatArray = field(default_factory=lambda: np.zeros(0))
     roughness_m: float = 0.0
+    cylinder_window: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
+    box_window: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def at_time(self, fraction: float | None) -> World:
+        """The world as it stands ``fraction`` (0-1) through the sequence: objects outside their
+        window removed. ``None``, or a world without windows, gives the world itself."""
+        if fraction is None or (len(self.cylinder_window) == 0 and len(self.box_window) == 0):
+            return self
+
+        def present(window: FloatArray, count: int) -> npt.NDArray[np.bool_]:
+            if len(window) == 0:
+                return np.ones(count, dtype=bool)
+            return (window[:, 0] <= fraction) & (fraction <= window[:, 1])
+
+        cyl = present(self.cylinder_window, len(self.cylinders))
+        box = present(self.box_window, len(self.boxes))
+        if cyl.all() and box.all():
+            return self
+        return replace(
+            self,
+            cylinders=self.cylinders[cyl],
+            cylinder_material=self.cylinder_material[cyl],
+            boxes=self.boxes[box],
+            box_material=self.box_material[box],
+            cylinder_window=np.zeros((0, 2)),
+            box_window=np.zeros((0, 2)),
+        )
 
     @property
     def num_rows(self) -> int:
@@ -116,14 +146,34 @@ class _Parts:
         self.shell_slope: list[float] = []
         self.wires: list[tuple[float, ...]] = []
         self.wire_material: list[int] = []
+        self.cylinder_windows: dict[int, tuple[float, float]] = {}
+        self.box_windows: dict[int, tuple[float, float]] = {}
 
-    def cylinder(self, row: tuple[float, ...], material: int) -> None:
+    def cylinder(
+        self, row: tuple[float, ...], material: int, window: tuple[float, float] | None = None
+    ) -> None:
+        if window is not None:
+            self.cylinder_windows[len(self.cylinders)] = window
         self.cylinders.append(row)
         self.cylinder_material.append(material)
 
-    def box(self, row: tuple[float, ...], material: int) -> None:
+    def box(
+        self, row: tuple[float, ...], material: int, window: tuple[float, float] | None = None
+    ) -> None:
+        if window is not None:
+            self.box_windows[len(self.boxes)] = window
         self.boxes.append(row)
         self.box_material.append(material)
+
+    @staticmethod
+    def windows(found: dict[int, tuple[float, float]], count: int) -> FloatArray:
+        """(count, 2) windows, always-there rows [0, 1]; empty when nothing comes and goes."""
+        if not found:
+            return np.zeros((0, 2))
+        window = np.tile([0.0, 1.0], (count, 1))
+        for index, (start, stop) in found.items():
+            window[index] = (start, stop)
+        return window
 
     def ellipsoid(self, row: tuple[float, ...], extinction: float, material: int) -> None:
         self.ellipsoids.append(row)
@@ -280,9 +330,19 @@ def _add_trellis(
             parts.wire_material.append(METAL)
 
 
-def _add_person(parts: _Parts, x: float, y: float, z: float) -> None:
-    parts.cylinder((x, y, 0.2, z - 0.1, z + 1.45), CLOTH)
-    parts.cylinder((x, y, 0.11, z + 1.45, z + 1.75), CLOTH)
+def _visit(rng: np.random.Generator, probability: float) -> tuple[float, float] | None:
+    """A window of the sequence in which a person or vehicle is there (None: all along)."""
+    if rng.random() >= probability:
+        return None
+    start = float(rng.uniform(0.0, 0.8))
+    return start, min(1.0, start + float(rng.uniform(0.15, 0.5)))
+
+
+def _add_person(
+    parts: _Parts, x: float, y: float, z: float, window: tuple[float, float] | None
+) -> None:
+    parts.cylinder((x, y, 0.2, z - 0.1, z + 1.45), CLOTH, window)
+    parts.cylinder((x, y, 0.11, z + 1.45, z + 1.75), CLOTH, window)
 
 
 def _add_bin_stack(parts: _Parts, x: float, y: float, z: float, levels: int) -> None:
@@ -302,7 +362,15 @@ def _add_bin_stack(parts: _Parts, x: float, y: float, z: float, levels: int) -> 
         )
 
 
-def _add_vehicle(parts: _Parts, x: float, y: float, z: float, scale: float, along_y: bool) -> None:
+def _add_vehicle(
+    parts: _Parts,
+    x: float,
+    y: float,
+    z: float,
+    scale: float,
+    along_y: bool,
+    window: tuple[float, float] | None,
+) -> None:
     """A tractor-like vehicle from boxes: body, cabin and four wheels (``scale`` 0.6 = a quad)."""
 
     def put(dx0: float, dx1: float, dy0: float, dy1: float, z0: float, z1: float) -> None:
@@ -318,6 +386,7 @@ def _add_vehicle(parts: _Parts, x: float, y: float, z: float, scale: float, alon
                 z + scale * z1,
             ),
             METAL,
+            window,
         )
 
     put(-1.5, 1.5, -0.6, 0.6, 0.5, 1.5)
@@ -362,7 +431,7 @@ def _add_clutter(
         x, y = row_spot() if rng.random() < 0.6 else headland_spot(0.5)
         if not wide and 0 < x < length:  # in a narrow corridor, stand in the plant line gap
             y = float(edges[int(np.argmin(np.abs(edges - y)))]) + 0.5 * np.sign(rng.random() - 0.5)
-        _add_person(parts, x, y, float(world_ground.ground_height(x, y)))
+        _add_person(parts, x, y, float(world_ground.ground_height(x, y)), _visit(rng, 0.7))
     for _ in range(preset.vehicles):
         x, y = headland_spot(3.0)
         _add_vehicle(
@@ -372,6 +441,7 @@ def _add_clutter(
             float(world_ground.ground_height(x, y)),
             float(rng.uniform(0.6, 1.0)),
             bool(rng.random() < 0.7),
+            _visit(rng, 0.5),
         )
 
 
@@ -585,4 +655,6 @@ def build_world(preset: FieldPreset, rows: int, rng: np.random.Generator) -> Wor
         slope=base.slope,
         shell_slope=np.asarray(parts.shell_slope, dtype=np.float64),
         roughness_m=base.roughness_m,
+        cylinder_window=_Parts.windows(parts.cylinder_windows, len(parts.cylinders)),
+        box_window=_Parts.windows(parts.box_windows, len(parts.boxes)),
     )
