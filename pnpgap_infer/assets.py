@@ -27,7 +27,7 @@ def default_model_path() -> Path:
     if missing:
         raise ModelFileError(
             f"{missing[0]}: the default model is not installed with this pnpgap; pass a model "
-            "explicitly (--model model.onnx / PlaceRecognizer.from_files('model.onnx')), e.g. "
+            "explicitly (--model model.onnx / PlaceRecognizer('model.onnx')), e.g. "
             "one made with `pnpgap export CKPT -o model.onnx`"
         )
     return path
