@@ -331,7 +331,7 @@ def test_every_format_and_a_bag_give_the_same_descriptor(
 ) -> None:
     from pnpgap_infer import PlaceRecognizer
 
-    recognizer = PlaceRecognizer.from_files(tiny_onnx_model)
+    recognizer = PlaceRecognizer(tiny_onnx_model)
     real_points.tofile(tmp_path / "s.bin")
     np.save(tmp_path / "s.npy", real_points)
     files = [
@@ -367,7 +367,7 @@ def test_build_database_from_a_bag_keeps_stamps_and_resumes(
     assert (again.added, again.skipped_existing) == (0, 3)
     from pnpgap_infer import PlaceRecognizer
 
-    recognizer = PlaceRecognizer.from_database(db)
+    recognizer = PlaceRecognizer(database=db)
     best = recognizer.query(scans[2], k=1, exclude_recent=0)[0]
     assert best.row == 2 and best.pose == (2.0, 0.0, 0.0)
     assert best.timestamp == pytest.approx(1_700_000_000.2)
