@@ -219,10 +219,10 @@ def _end_to_end(model_path: Path, folder: Path, config: RuntimeConfig) -> dict[s
     scan_path = folder / "000000.bin"
     scan.astype(np.float32).tofile(scan_path)
 
-    recognizer = PlaceRecognizer.from_files(model_path, threads=config.threads)
+    recognizer = PlaceRecognizer(model_path, threads=config.threads)
     database = rng.standard_normal((config.database_size, recognizer.descriptor_dim))
     database /= np.linalg.norm(database, axis=1, keepdims=True)
-    recognizer.add_batch(database.astype(np.float32))
+    recognizer.add_descriptors(database.astype(np.float32))
     preprocess = recognizer.model.preprocess
 
     points = read_scan(scan_path)
@@ -232,8 +232,8 @@ def _end_to_end(model_path: Path, folder: Path, config: RuntimeConfig) -> dict[s
         "read": lambda: read_scan(scan_path),
         "preprocess": lambda: preprocess_scan(points, preprocess, source=str(scan_path)),
         "descriptor": lambda: recognizer.model.embed(batch),
-        "search": lambda: recognizer.query(descriptor, k=5),
-        "total (describe + query)": lambda: recognizer.query(
+        "search": lambda: recognizer.query_descriptor(descriptor, k=5),
+        "total (describe + query)": lambda: recognizer.query_descriptor(
             recognizer.describe(read_scan(scan_path), source=str(scan_path)), k=5
         ),
     }
