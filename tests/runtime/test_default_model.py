@@ -63,3 +63,31 @@ def test_default_model_is_deterministic_and_tells_places_apart(
     resampled = recognizer.describe(synthetic_points[::-1].copy())  # same place, other sample
     elsewhere = recognizer.describe(synthetic_points * np.array([1.0, 2.5, 1.0], np.float32))
     assert float(here @ resampled) > float(here @ elsewhere)
+
+
+def test_public_robot_loop_runs_two_stages_with_the_shipped_model() -> None:
+    """``add(points, pose=...)`` then ``query(points, k=1, exclude_recent=N)`` on raw scans."""
+    from pnpgap_infer import PlaceRecognizer
+
+    rng = np.random.default_rng(11)
+
+    def scene(seed: int) -> np.ndarray:
+        local = np.random.default_rng(seed)
+        ground = np.column_stack([local.uniform(-30, 30, (6000, 2)), local.normal(0, 0.03, 6000)])
+        trees = [
+            np.column_stack(
+                [c + local.normal(0, 0.3, (300, 2)), local.uniform(0, local.uniform(1, 5), 300)]
+            )
+            for c in local.uniform(-25, 25, (12, 2))
+        ]
+        return np.concatenate([ground, *trees]).astype(np.float32)
+
+    recognizer = PlaceRecognizer(threads=1)
+    assert recognizer.verifies
+    places = [scene(seed) for seed in range(6)]
+    for i, points in enumerate(places):
+        recognizer.add(points, pose=(float(i), 0.0, 0.0))
+    revisit = places[1] + rng.normal(0, 0.02, places[1].shape).astype(np.float32)
+    best = recognizer.query(revisit, k=1, exclude_recent=2)[0]
+    assert best.row == 1 and best.verified and 0.7 <= best.score <= 1.0
+    assert best.yaw_deg == 0.0 and best.pose == (1.0, 0.0, 0.0)
