@@ -584,7 +584,7 @@ class PlaceDatabase:
         )
 
     def stage2_contexts(
-        self, rows: Sequence[int]
+        self, rows: npt.ArrayLike
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
         """Unit-column Scan Contexts of ``rows`` and whether each place has one.
 

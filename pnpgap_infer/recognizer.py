@@ -369,21 +369,21 @@ class PlaceRecognizer:
             self._database.stage2_contexts([])  # raises, naming the database
         two_stage = self.verifies if verify is None else verify
         descriptor = self.describe(points, source=source)
-        filters = {
-            "exclude_recent": exclude_recent,
-            "exclude_recent_s": exclude_recent_s,
-            "timestamp": timestamp,
-            "pose": None if pose is None else _position(pose),
-            "max_distance_m": max_distance_m,
-            "min_similarity": min_similarity,
-        }
-        if not two_stage:
-            matches = self._database.search(descriptor, k, **filters)
-        else:
-            similarities, rows = self._database.search_rows(
-                descriptor, max(k, self.top_k), **filters
-            )
+        similarities, rows = self._database.search_rows(
+            descriptor,
+            max(k, self.top_k) if two_stage else k,
+            exclude_recent=exclude_recent,
+            exclude_recent_s=exclude_recent_s,
+            timestamp=timestamp,
+            pose=None if pose is None else _position(pose),
+            max_distance_m=max_distance_m,
+            min_similarity=min_similarity,
+        )
+        if two_stage:
             matches = self._verified(points, similarities, rows, k, register, source)
+        else:
+            pairs = zip(similarities.tolist(), rows.tolist(), strict=True)
+            matches = [self._database.match_at(row, similarity) for similarity, row in pairs]
         if min_score is not None:
             matches = [m for m in matches if m.score >= min_score]
         return [replace(m, rank=rank) for rank, m in enumerate(matches)]

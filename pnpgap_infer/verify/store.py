@@ -159,7 +159,9 @@ class SignatureStore:
         start, stop = int(self._offsets[row]), int(self._offsets[row + 1])
         if stop <= start:
             return None
-        return self._points[start:stop].astype(np.float32) / np.float32(_POINT_SCALE)
+        points: npt.NDArray[np.float32] = self._points[start:stop].astype(np.float32)
+        points /= np.float32(_POINT_SCALE)
+        return points
 
     def encode(self) -> bytes:
         """All rows as an uncompressed NPZ of plain arrays (readable without pickle)."""
