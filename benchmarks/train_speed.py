@@ -98,7 +98,7 @@ class _Variant:
         if self.cursor + size > len(self.order):
             self.order = self.rng.permutation(len(self.dataset))
             self.cursor = 0
-        chunk = self.order[self.cursor : self.cursor + size].tolist()
+        chunk: list[int] = self.order[self.cursor : self.cursor + size].tolist()
         self.cursor += size
         return chunk
 

@@ -449,7 +449,7 @@ def build_optimizer(model: nn.Module, config: ExperimentConfig) -> torch.optim.O
 
 def _rng_state(device: torch.device) -> dict[str, Any]:
     """The global RNG states of torch (CPU and CUDA), numpy and python, checkpoint-safe."""
-    _, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)  # type: ignore[misc]
+    _, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)
     version, internal, gauss_next = random.getstate()
     state: dict[str, Any] = {
         "torch": torch.get_rng_state(),
