@@ -16,7 +16,7 @@ adds it::
 
 **Two stages.** ``query`` takes the ``top_k`` (default :data:`DEFAULT_TOP_K`) most similar
 descriptors from FAISS, then re-ranks them by a calibrated score that adds the Scan Context
-distance of each candidate (stored at ``add`` time, 2.4 KB per place), and reports the yaw.
+distance of each candidate (stored at ``add`` time, 1.2 KB per place), and reports the yaw.
 Databases saved before stage 2 existed (or built with ``verification=False``) answer with
 stage 1 only. Methods that take ``points`` take raw scans; descriptors have their own
 methods (``add_descriptor``, ``add_descriptors``, ``query_descriptor``).

@@ -64,7 +64,7 @@ def index_build(
     stage2: bool = typer.Option(
         True,
         "--stage2/--no-stage2",
-        help="Store a Scan Context per place (2.4 KB) so queries re-rank and verify.",
+        help="Store a Scan Context per place (1.2 KB) so queries re-rank and verify.",
     ),
     keep_points: int = typer.Option(
         0,

@@ -85,7 +85,7 @@ def test_recognizer_reports_relative_pose_when_places_keep_points(tiny_onnx_mode
     angle, shift = _errors(best.relative_pose, truth)
     assert angle < 1.0 and shift < 0.1, (angle, shift)
     assert best.to_dict()["relative_pose"] == best.relative_pose.tolist()
-    assert recognizer.database.verification.bytes_per_place == 2400 + 1 + 4096 * 6 + 8
+    assert recognizer.database.verification.bytes_per_place == 1200 + 1 + 4096 * 6 + 8
 
 
 def test_kitti_scan_transform_is_recovered(kitti_scan_path: Path) -> None:
