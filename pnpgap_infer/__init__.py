@@ -18,6 +18,7 @@ from .errors import (
     ProviderError,
     ScanFormatError,
 )
+from .gate import GateConfig, LoopClosureGate
 from .index import Match
 from .preprocess import preprocess_batch, preprocess_scan
 from .recognizer import PlaceRecognizer
@@ -35,7 +36,9 @@ __all__ = [
     "OUTPUT_NAME",
     "DatasetError",
     "EmptyScanError",
+    "GateConfig",
     "IndexMismatchError",
+    "LoopClosureGate",
     "Match",
     "ModelContractError",
     "ModelFileError",
