@@ -6,6 +6,6 @@ torch at import time; ``train``, ``export`` and ``eval --checkpoint`` do in thei
 
 from __future__ import annotations
 
-from . import bench, bench_train, demo, eval, export, synth, train
+from . import bench, bench_loop, bench_train, demo, eval, export, synth, train
 
-__all__ = ["bench", "bench_train", "demo", "eval", "export", "synth", "train"]
+__all__ = ["bench", "bench_loop", "bench_train", "demo", "eval", "export", "synth", "train"]
