@@ -135,7 +135,8 @@ def quantize_int8(
     """Write an int8 copy of ``fp32_path`` if its Recall@1 on ``held_out`` stays within bounds.
 
     Args:
-        fp32_path: an fp32 ``model.onnx`` written by :func:`pnpgap.export.onnx_export.export_descriptor`.
+        fp32_path: an fp32 ``model.onnx`` written by
+            :func:`pnpgap.export.onnx_export.export_descriptor`.
         held_out: a sequence folder not used in training (any format ``load_sequence`` reads).
         out_path: the int8 file; default ``<stem>.int8.onnx`` beside ``fp32_path``.
         calibration: sequence whose scans set the activation ranges; default ``held_out``

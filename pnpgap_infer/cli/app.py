@@ -24,7 +24,9 @@ err_console = Console(stderr=True)
 class OneLineErrors(TyperGroup):
     """Turns library errors raised by any (sub)command into one clear line and exit code 1."""
 
-    def invoke(self, ctx: typer.Context) -> Any:
+    # The click Context class is click's own or typer's vendored copy, by typer version, so the
+    # argument stays untyped rather than naming either.
+    def invoke(self, ctx: Any) -> Any:
         try:
             return super().invoke(ctx)
         except (PnpgapError, ImportError, OSError) as err:
