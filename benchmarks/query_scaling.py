@@ -191,13 +191,14 @@ def _measure(
 def run_query_scaling(config: QueryScalingConfig, *, show_progress: bool = False) -> dict[str, Any]:
     """Measure every (size, index type) pair; returns a JSON-ready result with ``tables``."""
     import faiss
-    from tqdm import tqdm
+
+    from pnpgap_infer.progress import track
 
     if config.threads is not None:
         faiss.omp_set_num_threads(config.threads)
     rows: list[dict[str, Any]] = []
     kinds = ["flat", *[t for t in config.index_types if t != "flat"]]
-    for size in tqdm(config.sizes, desc="sizes", disable=not show_progress):
+    for size in track(config.sizes, description="sizes", show_progress=show_progress):
         database, queries, sources = make_vectors(
             size, config.queries, config.dim, config.noise, config.seed
         )

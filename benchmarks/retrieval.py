@@ -29,6 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pnpgap_infer.hints import needs
+
 from .report import Table, machine_info, write_json
 
 __all__ = [
@@ -335,17 +337,17 @@ def run_retrieval(config: RetrievalConfig) -> dict[str, Any]:
     """Run every variant on every fold; writes JSON, Markdown and plots under ``out_dir``.
 
     Raises:
-        ImportError: torch (``pnpgap[train]``) is missing.
+        ImportError: torch (the ``train`` extra) is missing.
         DatasetError: ``data`` holds no sequence; ConfigError: bad trainer overrides.
     """
     if config.train:
         try:
             import torch  # noqa: F401
         except ImportError as err:
-            raise ImportError(
-                "the retrieval benchmark needs: pip install 'pnpgap[train]' (or train=False "
-                "with baselines/onnx_models only)"
-            ) from err
+            hint = needs(
+                "training in the retrieval benchmark", "torch", extras=("train",), torch=True
+            )
+            raise ImportError(f"{hint} (or train=False with baselines/onnx_models only)") from err
     preset = PRESETS[config.preset]
     out_dir = Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,8 @@ import numpy as np
 import numpy.typing as npt
 from pnpgap.training.names import MODEL_KINDS
 
+from pnpgap_infer.hints import needs
+
 from .report import Table, Timing, machine_info, time_call
 
 __all__ = ["MODELS", "PAPER", "RuntimeConfig", "run_runtime"]
@@ -255,15 +257,17 @@ def run_runtime(config: RuntimeConfig, *, show_progress: bool = False) -> dict[s
 
     Raises:
         ValueError: ``device="cuda"`` without a CUDA-capable torch.
-        ImportError: torch (``pnpgap[train]``) is missing.
+        ImportError: torch (the ``train`` extra) is missing.
     """
     try:
         import torch
     except ImportError as err:
-        raise ImportError("the runtime benchmark needs torch: pip install 'pnpgap[train]'") from err
+        raise ImportError(
+            needs("the runtime benchmark", "torch", extras=("train",), torch=True)
+        ) from err
     if config.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("device 'cuda' requested but torch.cuda.is_available() is False")
-    from tqdm import tqdm
+    from pnpgap_infer.progress import track
 
     kinds = ["pgap", *[m for m in config.models if m != "pgap"]]
     batch = _synthetic_batch(config.batch, config.points, config.seed)
@@ -272,7 +276,7 @@ def run_runtime(config: RuntimeConfig, *, show_progress: bool = False) -> dict[s
     with _torch_threads(config.threads), tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         pgap_model = None
-        for kind in tqdm(kinds, desc="models", disable=not show_progress):
+        for kind in track(kinds, description="models", show_progress=show_progress):
             repeats = config.repeats if kind == "pgap" else (config.heavy_repeats or config.repeats)
             logger.info("timing %s (torch eager, %s, %d repeats)", kind, config.device, repeats)
             params, timing, model = _time_torch(kind, batch, config, repeats)

@@ -8,7 +8,7 @@ ranks the database [0, q - W) of each query scan q (``ranked``): places best fir
 Time is measured inside each method: describing a scan (per scan) and searching (per query).
 
 Scan Context comes from :mod:`pnpgap_infer.verify.scan_context`; MapClosures is the PyPI
-package ``map-closures`` (``pip install 'pnpgap[peers]'``), imported only when used
+package ``map-closures`` (the ``peers`` extra), imported only when used
 (:mod:`.baselines_mapclosures`).
 """
 

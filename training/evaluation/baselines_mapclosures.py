@@ -25,6 +25,8 @@ import numpy as np
 import numpy.typing as npt
 from pnpgap.training.evaluation.baselines import Method, Ranked
 
+from pnpgap_infer.hints import needs
+
 __all__ = ["DEFAULT_AGGREGATE_SCANS", "MapClosuresMethod", "planar_poses_from_positions"]
 
 #: Scans per aggregated local map (about 5 m of travel at the synthetic 1 scan per metre).
@@ -39,7 +41,7 @@ def _map_closures() -> Any:
         from map_closures.map_closures import MapClosures
     except ImportError as err:
         raise ImportError(
-            "the MapClosures baseline needs the peers extra: pip install 'pnpgap[peers]'"
+            needs("the MapClosures baseline", "map_closures", extras=("peers",))
         ) from err
     return MapClosures(MapClosuresConfig())
 

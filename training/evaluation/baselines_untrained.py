@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pnpgap_infer.hints import needs
+
 __all__ = ["UNTRAINED_NAME", "write_untrained_model"]
 
 #: Run name of the untrained network in tables.
@@ -32,7 +34,7 @@ def write_untrained_model(out_dir: str | Path, *, num_points: int = 2048, seed: 
         from pnpgap.training.checkpoint import build_place_model, save_checkpoint
     except ImportError as err:
         raise ImportError(
-            "the untrained baseline builds a network: pip install 'pnpgap[train]'"
+            needs("the untrained baseline", "torch", extras=("train",), torch=True)
         ) from err
     from pnpgap_infer.contract import PreprocessConfig
 

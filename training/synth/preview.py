@@ -13,6 +13,8 @@ from pnpgap.training.synth.generate import _SCAN, FieldSetup, SynthConfig, plan_
 from pnpgap.training.synth.lidar import simulate_scan
 from pnpgap.training.synth.world import MATERIALS, World
 
+from pnpgap_infer.hints import needs
+
 __all__ = ["preview_config", "preview_pose", "write_preview"]
 
 # Material colours on the map (index = world.MATERIALS).
@@ -90,7 +92,7 @@ def write_preview(config: SynthConfig, path: str | Path, *, max_points: int = 12
     """Write the preview PNG of ``config``'s field (the scan is the one the sequence would hold).
 
     Raises:
-        ImportError: matplotlib is missing (``pip install 'pnpgap[plot]'``).
+        ImportError: matplotlib is missing (the ``plot`` extra).
     """
     try:
         import matplotlib
@@ -98,7 +100,7 @@ def write_preview(config: SynthConfig, path: str | Path, *, max_points: int = 12
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as err:
-        raise ImportError("previews need matplotlib: pip install 'pnpgap[plot]'") from err
+        raise ImportError(needs("previews", "matplotlib", extras=("plot",))) from err
     setup = plan_field(config)
     world, trajectory = setup.world, setup.trajectory
     pose = preview_pose(setup)

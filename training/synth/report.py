@@ -10,6 +10,8 @@ import numpy as np
 import numpy.typing as npt
 from rich.table import Table
 
+from pnpgap_infer.hints import needs
+
 if TYPE_CHECKING:
     from pnpgap.training.synth.generate import SynthSummary
 
@@ -70,7 +72,7 @@ def plot_trajectory(
     """Write a PNG of the trajectory, one colour per segment (grey: outside all segments).
 
     Raises:
-        ImportError: matplotlib is missing (``pip install 'pnpgap[plot]'``).
+        ImportError: matplotlib is missing (the ``plot`` extra).
     """
     try:
         import matplotlib
@@ -78,7 +80,7 @@ def plot_trajectory(
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as err:
-        raise ImportError("plotting needs matplotlib: pip install 'pnpgap[plot]'") from err
+        raise ImportError(needs("plotting", "matplotlib", extras=("plot",))) from err
     xy = np.asarray(positions, dtype=np.float64)[:, :2]
     labels = np.asarray(segments)
     path = Path(path)
