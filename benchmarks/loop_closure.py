@@ -134,7 +134,9 @@ def _fraction(num: int, den: int) -> float | None:
     return num / den if den else None
 
 
-def _accepting(accepted: npt.NDArray[np.bool_], is_true: npt.NDArray[np.bool_], positives: int):
+def _accepting(
+    accepted: npt.NDArray[np.bool_], is_true: npt.NDArray[np.bool_], positives: int
+) -> dict[str, Any]:
     """Precision/recall of a yes/no acceptance rule over every query scan."""
     tp = int((accepted & is_true).sum())
     count = int(accepted.sum())
@@ -150,6 +152,7 @@ def _accepting(accepted: npt.NDArray[np.bool_], is_true: npt.NDArray[np.bool_], 
 def _measure_field(folder: Path, config: LoopClosureConfig) -> dict[str, Any]:
     """Run the robot loop over one field and score every method on it."""
     from pnpgap.training.evaluation.precision_recall import (
+        Top1Matches,
         every_scan_queries,
         label_top1,
         precision_recall,
@@ -236,7 +239,7 @@ def _measure_field(folder: Path, config: LoopClosureConfig) -> dict[str, Any]:
         if best:
             sc_top1[qi], sc_score[qi] = best[0].row, -best[0].distance
 
-    def labelled(top1: npt.NDArray[np.int64], scores: npt.NDArray[np.float64]):
+    def labelled(top1: npt.NDArray[np.int64], scores: npt.NDArray[np.float64]) -> Top1Matches:
         return label_top1(
             seq.positions[:n],
             seq.segments[:n],
