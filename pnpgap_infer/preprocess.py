@@ -39,9 +39,11 @@ def clean_points(points: npt.ArrayLike, *, source: str = "scan") -> npt.NDArray[
             f"{source}: points must have shape (N, 3) or (N, 3+extra), got {array.shape}"
         )
     xyz = np.ascontiguousarray(array[:, :3], dtype=np.float32)
-    finite = np.isfinite(xyz).all(axis=1)
+    finite = np.isfinite(xyz)
+    # One flat reduction answers the usual all-finite case; the per-row one (several times
+    # slower on (N, 3)) runs only when some value is NaN or inf.
     if not finite.all():
-        xyz = np.ascontiguousarray(xyz[finite])
+        xyz = np.ascontiguousarray(xyz[finite.all(axis=1)])
     return xyz
 
 

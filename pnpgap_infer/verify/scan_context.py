@@ -121,7 +121,11 @@ def scan_context(
     )
     np.minimum(rings, config.num_rings - 1, out=rings)
     turns = np.arctan2(y, x) * np.float32(config.num_sectors / (2.0 * np.pi))
-    sectors = np.floor(turns).astype(np.intp) % config.num_sectors
+    # turns lie in [-sectors/2, sectors/2], so one wrap of the negatives equals ``% sectors``
+    # (integer modulo is the slowest step on a full scan).
+    sectors = np.floor(turns).astype(np.intp)
+    sectors[sectors < 0] += config.num_sectors
+    np.minimum(sectors, config.num_sectors - 1, out=sectors)
     # Heights above the lowest point are >= 0, so 0 can mark an empty cell.
     image = np.zeros(config.num_rings * config.num_sectors, dtype=np.float32)
     np.maximum.at(image, rings * config.num_sectors + sectors, z - z.min())
