@@ -489,26 +489,8 @@ class PlaceDatabase:
         """Like :meth:`search`, but only ``(similarities, rows)`` arrays, best first.
 
         For callers that re-rank many candidates and build :class:`Match` objects for a few
-        (:meth:`match_at`).
-
-        Args:
-            descriptor: (D,) unit descriptor of the query.
-            k: at most this many matches.
-            exclude_recent: ignore the last N added places (the robot's own recent frames).
-            exclude_recent_s: ignore places newer than ``timestamp - exclude_recent_s``
-                (needs timestamps on every place).
-            timestamp: the query's time in seconds; default the newest stored timestamp.
-            pose: the query's (x, y, z), needed by ``max_distance_m``.
-            max_distance_m: only places within this many metres of ``pose`` (places without
-                a pose are skipped).
-            min_similarity: drop matches whose similarity is below this.
-
-        Returns:
-            Up to ``k`` matches; an empty list when nothing qualifies.
-
-        Raises:
-            ModelContractError: bad descriptor.
-            ValueError: bad arguments, or a filter whose metadata is missing.
+        (:meth:`match_at`). Arguments, filters and errors are those of :meth:`search`; both
+        arrays are empty when nothing qualifies.
         """
         query = self.check_descriptors(descriptor)
         if query.shape[0] != 1:

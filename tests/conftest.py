@@ -223,3 +223,22 @@ def make_tiny_onnx(tmp_path: Path) -> TinyOnnxFactory:
 def tiny_onnx_model(make_tiny_onnx: TinyOnnxFactory) -> Path:
     """``tmp_path/model.onnx`` + ``model.json``: contract names, dynamic B and N, num_points 512."""
     return make_tiny_onnx()
+
+
+@pytest.fixture
+def tiny_checkpoint(tmp_path: Path) -> Path:
+    """``tmp_path/run/best.pt``: an untrained PointNetPGAP with SLC, 128-point preprocessing."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from pnpgap.training.checkpoint import build_place_model, save_checkpoint
+
+    model = build_place_model("pgap", {}, num_segments=3, slc=True).eval()
+    return save_checkpoint(
+        tmp_path / "run" / "best.pt",
+        model=model,
+        model_kind="pgap",
+        preprocess=PreprocessConfig(num_points=128, min_points=16),
+        train_config={},
+        epoch=0,
+        metrics={},
+    )

@@ -80,7 +80,7 @@ def test_wheel_installs_no_generic_names(installed_wheel: Path, tmp_path: Path) 
 
 @pytest.mark.slow
 def test_installed_demo_and_export_run(
-    installed_wheel: Path, tmp_path: Path, tiny_checkpoint_for_packaging: Path
+    installed_wheel: Path, tmp_path: Path, tiny_checkpoint: Path
 ) -> None:
     pytest.importorskip("matplotlib")
     code = (
@@ -97,7 +97,7 @@ def test_installed_demo_and_export_run(
     )
     env = {**os.environ, "PYTHONPATH": str(installed_wheel), "PYTHONSAFEPATH": "1"}
     done = subprocess.run(
-        [sys.executable, "-c", code, str(tiny_checkpoint_for_packaging)],
+        [sys.executable, "-c", code, str(tiny_checkpoint)],
         cwd=tmp_path,
         env=env,
         capture_output=True,
@@ -106,26 +106,6 @@ def test_installed_demo_and_export_run(
     )
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert (tmp_path / "m" / "model.onnx").is_file()
-
-
-@pytest.fixture
-def tiny_checkpoint_for_packaging(tmp_path: Path) -> Path:
-    pytest.importorskip("torch")
-    pytest.importorskip("onnx")
-    from pnpgap.training.checkpoint import build_place_model, save_checkpoint
-
-    from pnpgap_infer.contract import PreprocessConfig
-
-    model = build_place_model("pgap", {}, num_segments=3, slc=True).eval()
-    return save_checkpoint(
-        tmp_path / "run" / "best.pt",
-        model=model,
-        model_kind="pgap",
-        preprocess=PreprocessConfig(num_points=128, min_points=16),
-        train_config={},
-        epoch=0,
-        metrics={},
-    )
 
 
 def test_version_comes_from_the_installed_metadata() -> None:

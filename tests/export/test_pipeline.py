@@ -12,8 +12,6 @@ from pnpgap.export.pipeline import (
     export_paths,
 )
 
-from pnpgap_infer.contract import PreprocessConfig
-
 
 def test_file_naming() -> None:
     ckpt = Path("runs/a/best.pt")
@@ -48,24 +46,12 @@ def test_request_checks_name_the_option() -> None:
             check_export_request(*args)
 
 
-def test_export_model_returns_what_it_wrote(tmp_path: Path) -> None:
-    pytest.importorskip("torch")
-    pytest.importorskip("onnx")
+def test_export_model_returns_what_it_wrote(tmp_path: Path, tiny_checkpoint: Path) -> None:
     from pnpgap.export.pipeline import export_model
-    from pnpgap.training.checkpoint import build_place_model, save_checkpoint
 
     from pnpgap_infer.meta import file_sha256, read_model_meta
 
-    model = build_place_model("pgap", {}, num_segments=3, slc=True).eval()
-    ckpt = save_checkpoint(
-        tmp_path / "run" / "best.pt",
-        model=model,
-        model_kind="pgap",
-        preprocess=PreprocessConfig(num_points=128, min_points=16),
-        train_config={},
-        epoch=0,
-        metrics={},
-    )
+    ckpt = tiny_checkpoint
     result = export_model(ckpt, tmp_path / "deploy" / "model.onnx")
     assert isinstance(result, ExportResult)
     assert result.model_path == result.fp32_path == tmp_path / "deploy" / "model.onnx"

@@ -9,27 +9,13 @@ import pytest
 from typer.testing import CliRunner
 
 from pnpgap_infer.cli import app
-from pnpgap_infer.contract import PreprocessConfig
 
 runner = CliRunner()
 
 
 @pytest.fixture
-def checkpoint(tmp_path: Path) -> Path:
-    pytest.importorskip("torch")
-    pytest.importorskip("onnx")
-    from pnpgap.training.checkpoint import build_place_model, save_checkpoint
-
-    model = build_place_model("pgap", {}, num_segments=3, slc=True).eval()
-    return save_checkpoint(
-        tmp_path / "run" / "best.pt",
-        model=model,
-        model_kind="pgap",
-        preprocess=PreprocessConfig(num_points=128, min_points=16),
-        train_config={},
-        epoch=0,
-        metrics={},
-    )
+def checkpoint(tiny_checkpoint: Path) -> Path:
+    return tiny_checkpoint
 
 
 def test_export_writes_model_and_prints_summary(checkpoint: Path, tmp_path: Path) -> None:
