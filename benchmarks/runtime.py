@@ -53,7 +53,7 @@ REFERENCE_PARAMS = {
     "overlap_transformer": 48_151_440,
     "logg3d": 8_834_583,
 }
-# Issue 6 targets on the 2-core CPU, 20 x 10k points.
+# Speed targets for the PNPGAP runtime on a 2-core CPU, 20 scans x 10k points per batch.
 TARGET_ORT_MS = 40.0
 TARGET_SPEEDUP = 5.0
 

@@ -155,7 +155,7 @@ def _reference(
     radius: float,
     top_k: int,
 ) -> list[float]:
-    """Loop-by-loop transcription of reference notes section e, for comparison."""
+    """Loop-by-loop transcription of the authors' evaluation loop, for comparison."""
     big_k = max(25, round(len(desc) / 100))
     hits = np.zeros(top_k)
     count = 0
