@@ -1,8 +1,9 @@
 """Training-tuple mining and evaluation-query selection from poses and segment labels.
 
 Rules follow the paper's Sec. III-C (B1) as the authors' code implements it: a positive lies
-within ``positive_radius_m`` of the anchor, in the same segment, and outside the last ``roi_frames`` frames before the anchor (the code's reading of "not the
-immediately previous scan"); anchors are at least ``anchor_spacing_m`` apart. Numpy only: the
+within ``positive_radius_m`` of the anchor, in the same segment, and outside the last
+``roi_frames`` frames before the anchor (the code's reading of "not the immediately previous
+scan"); anchors are at least ``anchor_spacing_m`` apart. Numpy only: the
 pairwise distances are computed in row chunks, which is fast enough for sequences of ~10k scans.
 """
 
