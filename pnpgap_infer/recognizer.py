@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,15 @@ logger = logging.getLogger(__name__)
 DEFAULT_TOP_K = 200
 
 
+@dataclass(frozen=True)
+class _ScanFeatures:
+    """Descriptor and stage-2 signature of one raw scan, kept with a private copy of it."""
+
+    points: npt.NDArray[Any]
+    descriptor: npt.NDArray[np.float32]
+    signature: PlaceSignature | None
+
+
 class PlaceRecognizer:
     """A descriptor model and the place database it fills and queries.
 
@@ -67,6 +76,10 @@ class PlaceRecognizer:
 
     Thread safety: ``describe*`` and ``query`` may run in several threads while one thread
     calls ``add`` (see :mod:`pnpgap_infer.index`).
+
+    The robot loop queries a scan and then adds the same scan, so ``query`` and ``add`` keep
+    the descriptor and signature of the last scan they saw and reuse them when the next call
+    gets an array equal to it (compared in full, so a reused buffer is never mistaken).
     """
 
     def __init__(
@@ -107,6 +120,7 @@ class PlaceRecognizer:
         if top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {top_k}")
         self.top_k = top_k
+        self._last_scan: _ScanFeatures | None = None
         if isinstance(model, DescriptorModel):
             if providers is not None or threads is not None or session is not None:
                 raise ValueError(
@@ -217,6 +231,24 @@ class PlaceRecognizer:
         spec = self._database.verification
         return None if spec is None else make_signature(points, spec, source=source)
 
+    def _scan_features(
+        self, points: npt.ArrayLike, source: str, *, with_signature: bool
+    ) -> tuple[npt.NDArray[np.float32], PlaceSignature | None]:
+        """Descriptor (and signature) of a raw scan, reusing the last scan's when it is equal."""
+        array = np.asarray(points)
+        last = self._last_scan
+        if not (
+            last is not None
+            and last.points.shape == array.shape
+            and last.points.dtype == array.dtype
+            and np.array_equal(last.points, array)
+        ):
+            last = _ScanFeatures(array.copy(), self.describe(array, source=source), None)
+        if with_signature and last.signature is None:
+            last = replace(last, signature=self.signature(array, source=source))
+        self._last_scan = last
+        return last.descriptor, last.signature
+
     # ------------------------------------------------------------------ adding
     def add(
         self,
@@ -240,14 +272,14 @@ class PlaceRecognizer:
             malformed pose.
         """
         source = scan_id or "scan"
-        descriptor = self.describe(points, source=source)
+        descriptor, signature = self._scan_features(points, source, with_signature=self.verifies)
         return self.add_descriptors(
             descriptor[np.newaxis],
             poses=None if pose is None else _position(pose)[np.newaxis],
             timestamps=None if timestamp is None else [timestamp],
             scan_ids=None if scan_id is None else [scan_id],
             segments=None if segment is None else [segment],
-            signatures=None if not self.verifies else [self.signature(points, source=source)],
+            signatures=None if not self.verifies else [signature],
         )[0]
 
     def add_batch(
@@ -368,7 +400,7 @@ class PlaceRecognizer:
         if verify and not self.verifies:
             self._database.stage2_contexts([])  # raises, naming the database
         two_stage = self.verifies if verify is None else verify
-        descriptor = self.describe(points, source=source)
+        descriptor, _ = self._scan_features(points, source, with_signature=False)
         similarities, rows = self._database.search_rows(
             descriptor,
             max(k, self.top_k) if two_stage else k,
@@ -431,7 +463,9 @@ class PlaceRecognizer:
         if not len(rows) or spec is None:
             pairs = zip(similarities[:k].tolist(), rows[:k].tolist(), strict=True)
             return [self._database.match_at(row, similarity) for similarity, row in pairs]
-        signature = make_signature(points, spec, source=source)
+        _, signature = self._scan_features(points, source, with_signature=True)
+        if signature is None:
+            raise RuntimeError(f"{source}: no stage-2 signature although the database keeps them")
         contexts, present = self._database.stage2_contexts(rows)
         distances, yaws = scan_context_distances(
             normalize_columns(signature.context), contexts, normalized=True
@@ -485,6 +519,7 @@ class PlaceRecognizer:
     def load(self, path: str | Path) -> None:
         """Replace the database with a saved one (checked against this model)."""
         self._database = self._load_database(path)
+        self._last_scan = None  # its signature followed the old database's spec
 
     def _load_database(self, path: str | Path) -> PlaceDatabase:
         database = PlaceDatabase.load(

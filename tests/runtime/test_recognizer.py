@@ -120,6 +120,38 @@ def test_rotated_scan_is_found_with_its_yaw(recognizer: PlaceRecognizer) -> None
         assert best.yaw_deg is not None and abs((best.yaw_deg - yaw + 180) % 360 - 180) <= 6.0
 
 
+def test_query_then_add_of_one_scan_describes_it_once(
+    recognizer: PlaceRecognizer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import pnpgap_infer.recognizer as recognizer_module
+
+    clouds = [field(seed) for seed in range(4)]
+    for cloud in clouds[:3]:
+        recognizer.add(cloud)
+    expected = recognizer.describe(clouds[3])
+    embeds: list[int] = []
+    signatures: list[int] = []
+    real_embed = recognizer.model.embed
+    real_signature = recognizer_module.make_signature
+    monkeypatch.setattr(recognizer.model, "embed", lambda b: embeds.append(1) or real_embed(b))
+    monkeypatch.setattr(
+        recognizer_module,
+        "make_signature",
+        lambda *a, **kw: signatures.append(1) or real_signature(*a, **kw),
+    )
+    scan = clouds[3].copy()
+    recognizer.query(scan, k=1)
+    row = recognizer.add(scan)
+    assert (len(embeds), len(signatures)) == (1, 1)
+    # The stored place is what a fresh computation gives.
+    stored = recognizer.query_descriptor(expected, k=1)
+    assert stored[0].row == row and stored[0].similarity == pytest.approx(1.0, abs=1e-5)
+    # A buffer reused for another scan is recomputed, never mistaken for the last one.
+    scan[:] = clouds[0]
+    best = recognizer.query(scan, k=1)[0]
+    assert best.row == 0 and len(embeds) == 2 and len(signatures) == 2
+
+
 def test_loop_closure_excludes_recent_frames_and_seconds(recognizer: PlaceRecognizer) -> None:
     clouds = scans(10)
     for i, cloud in enumerate(clouds):
