@@ -70,7 +70,7 @@ from ._index_memory import NO_SEGMENT, MetadataColumns, ReadWriteLock, as_column
 from .contract import DESCRIPTOR_DIM, METRIC
 from .errors import IndexMismatchError, ModelContractError
 from .hints import needs
-from .verify.score import stage1_score
+from .verify.score import DEFAULT_CALIBRATION, ScoreCalibration
 from .verify.store import PlaceSignature, SignatureStore, VerificationSpec
 
 __all__ = [
@@ -237,6 +237,8 @@ class PlaceDatabase:
         if descriptor_dim < 1:
             raise ValueError(f"descriptor_dim must be >= 1, got {descriptor_dim}")
         self._dim = descriptor_dim
+        # The model's map from similarity to Match.score; the recognizer sets its model's own.
+        self.score_calibration: ScoreCalibration = DEFAULT_CALIBRATION
         self._spec = spec or IndexSpec()
         self.model_onnx_sha256 = model_onnx_sha256
         self.model_path = model_path
@@ -562,7 +564,7 @@ class PlaceDatabase:
             pose=None if np.isnan(pose).any() else (float(pose[0]), float(pose[1]), float(pose[2])),
             timestamp=None if math.isnan(stamp) else stamp,
             segment=None if segment == NO_SEGMENT else segment,
-            score=stage1_score(similarity),
+            score=self.score_calibration.stage1(similarity),
         )
 
     def stage2_contexts(

@@ -42,13 +42,7 @@ from .preprocess import preprocess_scan
 from .runtime import DescriptorModel
 from .verify.registration import register_scans
 from .verify.scan_context import normalize_columns, scan_context_distances
-from .verify.score import (
-    STAGE2_BIAS,
-    STAGE2_SIMILARITY_WEIGHT,
-    STAGE2_SLOPE,
-    VERIFY_MIN_SCORE,
-    stage1_score,
-)
+from .verify.score import ScoreCalibration, calibration_of
 from .verify.store import PlaceSignature, VerificationSpec, make_signature, voxel_downsample
 
 __all__ = ["DEFAULT_TOP_K", "Match", "PlaceRecognizer"]
@@ -134,6 +128,9 @@ class PlaceRecognizer:
             )
         if database is not None and index_spec is not None:
             raise ValueError("index_spec only applies to a new database (database=None)")
+        self.score_calibration: ScoreCalibration = calibration_of(
+            self._model.meta.extra, source=f"{self._model.model_path} sidecar"
+        )
         if database is None:
             spec = VerificationSpec() if verification is True else verification or None
             self._database = PlaceDatabase(
@@ -147,6 +144,7 @@ class PlaceRecognizer:
             self._database = self._checked(database, database.path or Path("<PlaceDatabase>"))
         else:
             self._database = self._load_database(database)
+        self._database.score_calibration = self.score_calibration
 
     @staticmethod
     def _model_path(model: str | Path | None, database: str | Path | PlaceDatabase | None) -> Path:
@@ -471,12 +469,12 @@ class PlaceRecognizer:
             normalize_columns(signature.context), contexts, normalized=True
         )
         sims = similarities.astype(np.float64)
-        evidence = STAGE2_SIMILARITY_WEIGHT * sims - distances
+        calibration = self.score_calibration
         # Places without a signature keep their stage-1 score; they rank by it.
-        scores = np.where(present, _sigmoid(STAGE2_BIAS + STAGE2_SLOPE * evidence), 0.0)
+        scores = np.where(present, calibration.stage2(sims, distances), 0.0)
         missing = np.flatnonzero(~present)
         for i in missing:
-            scores[i] = stage1_score(float(sims[i]))
+            scores[i] = calibration.stage1(float(sims[i]))
         order = np.argsort(-scores, kind="stable")[:k]
         best: list[Match] = []
         for i in order:
@@ -485,7 +483,7 @@ class PlaceRecognizer:
                 match = replace(
                     match,
                     score=float(scores[i]),
-                    verified=bool(scores[i] >= VERIFY_MIN_SCORE),
+                    verified=bool(scores[i] >= calibration.verify_min_score),
                     yaw_deg=float(yaws[i]),
                     scan_context_distance=float(distances[i]),
                 )
@@ -519,6 +517,7 @@ class PlaceRecognizer:
     def load(self, path: str | Path) -> None:
         """Replace the database with a saved one (checked against this model)."""
         self._database = self._load_database(path)
+        self._database.score_calibration = self.score_calibration
         self._last_scan = None  # its signature followed the old database's spec
 
     def _load_database(self, path: str | Path) -> PlaceDatabase:
@@ -544,10 +543,6 @@ class PlaceRecognizer:
                 f"the model has {self._model.onnx_sha256}"
             )
         return database
-
-
-def _sigmoid(values: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    return np.asarray(0.5 * (1.0 + np.tanh(0.5 * values)))
 
 
 def _position(pose: npt.ArrayLike) -> npt.NDArray[np.float64]:

@@ -190,6 +190,9 @@ class TrainConfig:
     weight_decay: float = 5e-4
     batch_tuples: int = 8
     max_steps_per_epoch: int | None = None
+    # Tuples of a batch come from at most this many sequences (None: any). With negatives shared
+    # in the batch, tuples of the same field are each other's hard negatives.
+    batch_sequences: int | None = None
     patience: int = 20  # epochs without a better val Recall@1 before stopping; 0 disables
     device: str = "auto"
     amp: bool = True  # mixed precision, CUDA only
@@ -225,6 +228,8 @@ class TrainConfig:
         _check_min("train.eval_top_k", self.eval_top_k, 1)
         if self.max_steps_per_epoch is not None:
             _check_min("train.max_steps_per_epoch", self.max_steps_per_epoch, 1)
+        if self.batch_sequences is not None:
+            _check_min("train.batch_sequences", self.batch_sequences, 1)
         if self.threads is not None:
             _check_min("train.threads", self.threads, 1)
         _check_choice("train.device", self.device, DEVICES)

@@ -290,11 +290,62 @@ def _validate(
 
 
 def _epoch_batches(
-    sampler: DistributedSampler[int], batch_tuples: int, max_steps: int | None
+    sampler: DistributedSampler[int],
+    batch_tuples: int,
+    max_steps: int | None,
+    tuple_sequence: npt.NDArray[np.int64] | None = None,
+    batch_sequences: int | None = None,
 ) -> list[list[int]]:
     indices = list(sampler)
-    batches = [indices[i : i + batch_tuples] for i in range(0, len(indices), batch_tuples)]
+    if batch_sequences is not None and tuple_sequence is not None:
+        batches = grouped_batches(indices, tuple_sequence, batch_tuples, batch_sequences)
+    else:
+        batches = [indices[i : i + batch_tuples] for i in range(0, len(indices), batch_tuples)]
     return batches[:max_steps] if max_steps is not None else batches
+
+
+def grouped_batches(
+    indices: Sequence[int],
+    tuple_sequence: npt.NDArray[np.int64],
+    batch_tuples: int,
+    batch_sequences: int,
+) -> list[list[int]]:
+    """Batches whose tuples come from at most ``batch_sequences`` sequences.
+
+    With negatives shared in the batch, tuples of one field are each other's hard negatives
+    (neighbouring rows); tuples drawn from many fields see only easy cross-field ones. The
+    batches follow the shuffled order of ``indices``: each batch starts with the first unused
+    tuple, takes ``batch_tuples / batch_sequences`` tuples of its sequence in order, then the
+    next sequences likewise, so the result is a deterministic function of that order.
+    """
+    per_sequence = max(1, math.ceil(batch_tuples / batch_sequences))
+    order = [int(tuple_sequence[i]) for i in indices]
+    queues: dict[int, list[int]] = {}
+    rank = []
+    for index, seq in zip(indices, order, strict=True):
+        rank.append(len(queues.setdefault(seq, [])))
+        queues[seq].append(index)
+    heads = dict.fromkeys(queues, 0)
+    batches: list[list[int]] = []
+    first = 0  # position of the first tuple not yet in a batch
+    while True:
+        while first < len(order) and rank[first] < heads[order[first]]:
+            first += 1
+        if first == len(order):
+            return batches
+        batch: list[int] = []
+        used: set[int] = set()
+        position = first
+        while len(batch) < batch_tuples and position < len(order):
+            seq = order[position]
+            if seq not in used and rank[position] >= heads[seq]:
+                used.add(seq)
+                count = min(per_sequence, batch_tuples - len(batch))
+                take = queues[seq][heads[seq] : heads[seq] + count]
+                heads[seq] += len(take)
+                batch.extend(take)
+            position += 1
+        batches.append(batch)
 
 
 def _write_metrics(out_dir: Path, history: Sequence[dict[str, Any]]) -> None:
@@ -667,7 +718,13 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
             net.train()
             sums = {"loss": 0.0, "triplet_loss": 0.0, "segment_loss": 0.0}
             steps = 0
-            batches = _epoch_batches(sampler, tc.batch_tuples, tc.max_steps_per_epoch)
+            batches = _epoch_batches(
+                sampler,
+                tc.batch_tuples,
+                tc.max_steps_per_epoch,
+                dataset.tuple_sequence,
+                tc.batch_sequences,
+            )
             for chunk in _progress(batches, show, f"epoch {epoch}"):
                 batch = dataset.make_batch(chunk, rng)
                 values = train_step(

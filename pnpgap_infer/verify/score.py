@@ -19,14 +19,26 @@ threshold; a model trained elsewhere may want its own fit.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from ..errors import ModelFileError
 
 __all__ = [
+    "DEFAULT_CALIBRATION",
+    "SCORE_SIDECAR_KEY",
     "STAGE1_BIAS",
     "STAGE1_SLOPE",
     "STAGE2_BIAS",
     "STAGE2_SIMILARITY_WEIGHT",
     "STAGE2_SLOPE",
     "VERIFY_MIN_SCORE",
+    "ScoreCalibration",
+    "calibration_of",
     "stage1_score",
     "stage2_evidence",
     "stage2_score",
@@ -62,3 +74,77 @@ def stage2_evidence(similarity: float, scan_context_distance: float) -> float:
 def stage2_score(similarity: float, scan_context_distance: float) -> float:
     """Score of a verified candidate from its similarity and Scan Context distance."""
     return _sigmoid(STAGE2_BIAS + STAGE2_SLOPE * stage2_evidence(similarity, scan_context_distance))
+
+
+#: Key of a model's own score fit in its sidecar's ``extra``.
+SCORE_SIDECAR_KEY = "match_score"
+
+
+@dataclass(frozen=True)
+class ScoreCalibration:
+    """One model's map from match evidence to ``Match.score`` (see the module docstring)."""
+
+    stage1_bias: float = STAGE1_BIAS
+    stage1_slope: float = STAGE1_SLOPE
+    stage2_similarity_weight: float = STAGE2_SIMILARITY_WEIGHT
+    stage2_bias: float = STAGE2_BIAS
+    stage2_slope: float = STAGE2_SLOPE
+    verify_min_score: float = VERIFY_MIN_SCORE
+
+    def stage1(self, similarity: float) -> float:
+        """Score of a descriptor-only match."""
+        return _sigmoid(self.stage1_bias + self.stage1_slope * similarity)
+
+    def evidence(
+        self, similarities: npt.ArrayLike, distances: npt.ArrayLike
+    ) -> npt.NDArray[np.float64]:
+        """What stage 2 ranks candidates by: higher is more alike."""
+        sims = np.asarray(similarities, dtype=np.float64)
+        return self.stage2_similarity_weight * sims - np.asarray(distances, dtype=np.float64)
+
+    def stage2(
+        self, similarities: npt.ArrayLike, distances: npt.ArrayLike
+    ) -> npt.NDArray[np.float64]:
+        """Scores of verified candidates from similarities and Scan Context distances."""
+        logits = self.stage2_bias + self.stage2_slope * self.evidence(similarities, distances)
+        return np.asarray(0.5 * (1.0 + np.tanh(0.5 * logits)), dtype=np.float64)
+
+    def to_dict(self) -> dict[str, float]:
+        """Plain floats, as stored in a sidecar."""
+        return {key: float(value) for key, value in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, source: str) -> ScoreCalibration:
+        """Parse a sidecar entry; a missing key keeps its default, a bad value is an error.
+
+        Raises:
+            ModelFileError: an unknown key or a value that is not a finite number.
+        """
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known - {"measured_on"})
+        if unknown:
+            raise ModelFileError(
+                f"{source}: unknown {SCORE_SIDECAR_KEY} keys {unknown}; expected {sorted(known)}"
+            )
+        values: dict[str, float] = {}
+        for key in known & set(data):
+            value = data[key]
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ModelFileError(f"{source}: {SCORE_SIDECAR_KEY}.{key} must be a number")
+            if not math.isfinite(value):
+                raise ModelFileError(f"{source}: {SCORE_SIDECAR_KEY}.{key} must be finite")
+            values[key] = float(value)
+        return cls(**values)
+
+
+DEFAULT_CALIBRATION = ScoreCalibration()
+
+
+def calibration_of(extra: Mapping[str, Any], *, source: str) -> ScoreCalibration:
+    """The score fit stored in a sidecar's ``extra``, else :data:`DEFAULT_CALIBRATION`."""
+    stored = extra.get(SCORE_SIDECAR_KEY)
+    if stored is None:
+        return DEFAULT_CALIBRATION
+    if not isinstance(stored, Mapping):
+        raise ModelFileError(f"{source}: {SCORE_SIDECAR_KEY} must be a mapping")
+    return ScoreCalibration.from_dict(stored, source=source)

@@ -154,6 +154,7 @@ class TupleDataset(Dataset[int]):
         self.anchors = np.concatenate(anchors)
         self.positives = np.concatenate(positives)
         self.negatives = np.concatenate(negatives)
+        self.tuple_sequence = self.sequence_of[self.anchors]
 
     def __len__(self) -> int:
         return len(self.anchors)
