@@ -1,6 +1,6 @@
 """Training configuration: nested dataclasses, YAML files, named presets, ``--set`` overrides.
 
-Resolution order: dataclass defaults (the paper's settings) <- preset <- YAML file <- ``--set
+Resolution order: dataclass defaults <- preset <- YAML file <- ``--set
 section.key=value`` overrides. An unknown section or key is an error that names it and where it
 came from, so a typo never silently trains with a default. The resolved configuration is written
 as ``config.yaml`` beside the checkpoints and can be printed with ``pnpgap train --print-config``.
@@ -92,11 +92,15 @@ class DataConfig:
     anchor_spacing_m: float = 0.5
     negative_rule: str = "paper"
     negative_sampling: str = "random"
+    # The first frames of each sequence are never mined as anchors (the authors' warmupitrs:
+    # 200); shipped tuple files are used as they are.
+    warmup_frames: int = 0
 
     def __post_init__(self) -> None:
         _check_min("data.num_points", self.num_points, 1)
         _check_min("data.cache_resamplings", self.cache_resamplings, 1)
         _check_min("data.roi_frames", self.roi_frames, 0)
+        _check_min("data.warmup_frames", self.warmup_frames, 0)
         _check_min("data.positive_radius_m", self.positive_radius_m, 0, strict=True)
         _check_choice("data.rotation", self.rotation, ROTATIONS)
         _check_choice("data.cache_dtype", self.cache_dtype, CACHE_DTYPES)
@@ -171,6 +175,9 @@ class LossConfig:
     # member the mining rule allows, so it sees at least its own ones.
     pool_negatives: int | None = None
     cross_sequence_negatives: bool = False  # different sequences may show the same field
+    # True: an anchor's negatives are every pool member the mining rule allows (the other
+    # tuples' scans too); False: only its own mined negatives, the paper's hardest-of-m.
+    in_batch_negatives: bool = True
 
     def __post_init__(self) -> None:
         _check_min("loss.margin", self.margin, 0)
@@ -179,6 +186,11 @@ class LossConfig:
         _check_min("loss.num_negatives", self.num_negatives, 1)
         if self.pool_negatives is not None:
             _check_min("loss.pool_negatives", self.pool_negatives, 0)
+        if not self.in_batch_negatives and self.pool_negatives == 0:
+            raise ConfigError(
+                "loss.in_batch_negatives = false with loss.pool_negatives = 0 leaves an anchor "
+                "no negative; set loss.pool_negatives to null (all m) or > 0"
+            )
 
 
 @dataclass(frozen=True)
@@ -212,6 +224,9 @@ class TrainConfig:
     eval_batch: int = 16
     eval_every: int = 1
     select_on: str = "val"  # "test" reproduces the authors' selection on the test sequence
+    # A validation sequence that is also a training sequence is an error unless this is set
+    # (its val Recall@1 would then be optimistic).
+    allow_val_in_train: bool = False
     eval_before_training: bool = True  # record the untrained network's val Recall@1
     show_progress: bool = True
 
@@ -259,12 +274,26 @@ SECTIONS: dict[str, type] = {
     "train": TrainConfig,
 }
 
-# Named presets: nested overrides of the defaults (which are the paper's settings).
+# Named presets: nested overrides of the defaults.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    # Paper Sec. IV-C: 10k points, AdamW 1e-4 / 5e-4, m = 20, margin 0.5, alpha 0.5, 200 epochs,
-    # early stopping on validation Recall@1; every tuple brings all 20 negatives into the batch.
+    # Paper Sec. III-C and IV-C: 10k points, AdamW 1e-4 / 5e-4, margin 0.5, alpha 0.5, 200
+    # epochs, early stopping on validation Recall@1. One tuple (anchor, positive, m = 20
+    # negatives) per forward pass and step, and its LazyTriplet takes the hardest of its own 20
+    # negatives only. SLC classes are the segments S1..SL shared by all sequences (L = the
+    # largest segment count), and the network runs in fp32 (no autocast).
     "paper": {
-        "train": {"device": "auto", "batch_tuples": 8, "patience": 20},
+        "data": {"segment_labels": "shared"},
+        "loss": {"pool_negatives": None, "in_batch_negatives": False},
+        "train": {"device": "auto", "batch_tuples": 1, "patience": 20, "amp": False},
+    },
+    # The paper's data and network with our speed-ups, so it is NOT the paper's recipe: pools
+    # of 8 tuples in one forward pass whose scans are each other's negatives (an anchor takes
+    # the hardest of ~130 instead of 20), one SLC class per (sequence, segment), and bf16
+    # autocast on CUDA.
+    "paper-fast": {
+        "data": {"segment_labels": "offset"},
+        "loss": {"pool_negatives": None, "in_batch_negatives": True},
+        "train": {"device": "auto", "batch_tuples": 8, "patience": 20, "amp": True},
     },
     # Tens of minutes on a 2-core CPU: fewer points, higher lr, and negatives shared in the batch:
     # each tuple brings only its anchor and positive, every other tuple's scans are its negatives

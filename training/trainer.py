@@ -179,7 +179,15 @@ def _load_split(config: ExperimentConfig, split: str) -> list[SequenceData]:
     return [load_sequence(p, config.data.format) for p in _split_folders(config, split)]
 
 
-def _validation_sequences(config: ExperimentConfig) -> list[SequenceData]:
+def _roots(sequences: Sequence[SequenceData]) -> dict[Path, str]:
+    """Resolved folder each loaded sequence was read from -> its name (the identity of a split
+    entry: ``SEQ`` and ``SEQ/extracted`` load the same files)."""
+    return {seq.root.resolve(): seq.name for seq in sequences}
+
+
+def _validation_sequences(
+    config: ExperimentConfig, train_seqs: Sequence[SequenceData] | None = None
+) -> list[SequenceData]:
     data, select_on = config.data, config.train.select_on
     if select_on == "none":
         return []
@@ -191,20 +199,31 @@ def _validation_sequences(config: ExperimentConfig) -> list[SequenceData]:
             "did; the reported test numbers are then optimistic"
         )
         return _load_split(config, "test")
-    val_paths = {p.resolve() for p in _split_folders(config, "val")}
-    clash = val_paths & {p.resolve() for p in _split_folders(config, "test")}
+    val_seqs = _load_split(config, "val")
+    val_roots = _roots(val_seqs)
+    clash = sorted(str(root) for root in val_roots.keys() & _roots(_load_split(config, "test")))
     if clash:
         raise ConfigError(
-            f"validation sequence(s) {sorted(map(str, clash))} are also test sequences; pick "
+            f"validation sequence(s) {clash} are also test sequences (same folder on disk); pick "
             "another data.val, or set train.select_on=test to reproduce the authors' selection"
         )
     if not data.val:
         logger.warning("no validation sequence (data.val); best.pt will not be selected")
-    if val_paths & {p.resolve() for p in _split_folders(config, "train")}:
-        logger.warning(
-            "a validation sequence is also a training sequence; val Recall@1 is optimistic"
+    if train_seqs is None:
+        train_seqs = _load_split(config, "train")
+    shared = sorted(str(root) for root in val_roots.keys() & _roots(train_seqs))
+    if shared and not config.train.allow_val_in_train:
+        raise ConfigError(
+            f"validation sequence(s) {shared} are also training sequences (same folder on "
+            "disk), so val Recall@1 and the best.pt choice would be optimistic; pick another "
+            "data.val or set train.allow_val_in_train=true to accept that"
         )
-    return _load_split(config, "val")
+    if shared:
+        logger.warning(
+            "validation sequence(s) %s are also training sequences; val Recall@1 is optimistic",
+            shared,
+        )
+    return val_seqs
 
 
 def embed_scans(
@@ -483,6 +502,8 @@ def build_tuple_dataset(
         use_shipped_tuples=dc.use_shipped_tuples,
         segment_labelling=dc.segment_labels,
         cross_sequence_negatives=lc.cross_sequence_negatives,
+        in_batch_negatives=lc.in_batch_negatives,
+        warmup_frames=dc.warmup_frames,
         seed=config.train.seed,
     )
 
@@ -598,7 +619,7 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
     show = tc.show_progress and ctx.main
 
     train_seqs = _load_split(config, "train")
-    val_seqs = _validation_sequences(config)
+    val_seqs = _validation_sequences(config, train_seqs)
     preprocess = dc.preprocess()
     cache_dir = Path(dc.cache_dir) if dc.cache_dir else out_dir / "cache"
 

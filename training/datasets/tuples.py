@@ -17,6 +17,10 @@ negatives every pool member that the mining rule allows for it (checked with
 This makes each forward count on a CPU: a pool of ~40 scans gives every anchor ~30 negatives.
 With ``pool_negatives=0`` a tuple brings only its anchor and positive, and the other tuples'
 scans are its negatives (about 2 scans forwarded per tuple).
+
+With ``in_batch_negatives=False`` an anchor uses only its own mined negatives (the paper's
+LazyTriplet: the hardest of its m negatives); the other tuples' scans are still forwarded in the
+same pass but never enter its loss.
 """
 
 from __future__ import annotations
@@ -104,10 +108,17 @@ class TupleDataset(Dataset[int]):
         use_shipped_tuples: bool = True,
         segment_labelling: str = "offset",
         cross_sequence_negatives: bool = False,
+        in_batch_negatives: bool = True,
+        warmup_frames: int = 0,
         seed: int = 0,
     ) -> None:
         if len(sequences) != len(caches) or not sequences:
             raise ValueError(f"need one cache per sequence, got {len(sequences)}/{len(caches)}")
+        if not in_batch_negatives and pool_negatives == 0:
+            raise ValueError(
+                "pool_negatives = 0 with in_batch_negatives off leaves no negative at all; "
+                "set pool_negatives to None (all m) or > 0"
+            )
         self.sequences = list(sequences)
         self.caches = list(caches)
         self.pool_negatives = pool_negatives
@@ -115,6 +126,7 @@ class TupleDataset(Dataset[int]):
         self.negative_radius_m = negative_radius_m
         self.negative_rule = negative_rule
         self.cross_sequence_negatives = cross_sequence_negatives
+        self.in_batch_negatives = in_batch_negatives
         sizes = [len(s) for s in sequences]
         self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         self.sequence_of = np.repeat(np.arange(len(sequences)), sizes)
@@ -132,6 +144,7 @@ class TupleDataset(Dataset[int]):
                     roi_frames=roi_frames,
                     anchor_spacing_m=anchor_spacing_m,
                     num_negatives=num_negatives,
+                    warmup_frames=warmup_frames,
                     negative_rule=negative_rule,
                     negative_sampling=negative_sampling,
                     seed=seed + k,
@@ -183,7 +196,10 @@ class TupleDataset(Dataset[int]):
         anchor_pos = inverse[:count]
         positive_pos = inverse[count : 2 * count]
         own_pos = inverse[2 * count :].reshape(own.shape)
-        mask = self._negative_mask(anchors, scan_ids)
+        if self.in_batch_negatives:
+            mask = self._negative_mask(anchors, scan_ids)
+        else:
+            mask = np.zeros((count, len(scan_ids)), dtype=bool)
         mask[np.arange(count)[:, None], own_pos] = True  # mined negatives always count
         mask[np.arange(count), anchor_pos] = False
         mask[np.arange(count), positive_pos] = False
