@@ -58,7 +58,7 @@ def test_without_in_batch_negatives_an_anchor_sees_only_its_own(
 def test_own_negatives_need_a_pool(tiny_sequences: dict[str, Path], tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="no negative"):
         _dataset(tiny_sequences, tmp_path, in_batch=False, pool=0)
-    with pytest.raises(ConfigError, match="loss.in_batch_negatives"):
+    with pytest.raises(ConfigError, match=r"loss\.in_batch_negatives"):
         load_config(overrides=["loss.in_batch_negatives=false", "loss.pool_negatives=0"])
 
 
@@ -105,7 +105,7 @@ def test_val_overlapping_train_is_an_error_unless_allowed(
 ) -> None:
     train = tiny_sequences["train"]
     config = _split_config([str(train)], [str(train / "extracted")], [])
-    with pytest.raises(ConfigError, match="train.allow_val_in_train"):
+    with pytest.raises(ConfigError, match=r"train\.allow_val_in_train"):
         _validation_sequences(config)  # type: ignore[arg-type]
     allowed = _split_config(
         [str(train)], [str(train / "extracted")], [], "train.allow_val_in_train=true"
