@@ -105,8 +105,11 @@ def _negative_mask(
     """(A, C) validity of each candidate as a negative of each anchor, from their distances."""
     other_segment = anchor_segments[:, None] != candidate_segments[None, :]
     if negative_rule == "paper":
-        # Paper: every pair that is not a positive is a negative. We keep a safety margin: a scan
-        # within the positive radius is never a negative, even in another segment (a row border).
+        # Not the paper's "every pair that is not a positive": a same-segment scan between the
+        # two radii (2 to 10 m) is neither positive nor negative (it shows much of the same
+        # place), and no scan within the positive radius is a negative, even in another
+        # segment (a row border). Negatives: same segment beyond negative_radius_m, or another
+        # segment beyond positive_radius_m.
         mask: npt.NDArray[np.bool_] = ((distances > negative_radius_m) | other_segment) & (
             distances > positive_radius_m
         )
@@ -139,8 +142,9 @@ def is_negative_matrix(
         candidates: (C,) scan indices.
         positive_radius_m: no scan closer than this is ever a negative (``"paper"`` rule).
         negative_radius_m: scans farther than this are negatives.
-        negative_rule: ``"paper"`` (farther than ``negative_radius_m`` OR another segment) or
-            ``"authors"`` (at least ``negative_radius_m`` away AND another segment).
+        negative_rule: ``"paper"`` (farther than ``negative_radius_m``, or in another segment
+            and farther than ``positive_radius_m``: same-segment scans in between are left
+            out) or ``"authors"`` (at least ``negative_radius_m`` away AND another segment).
 
     Returns:
         (A, C) bool; an anchor is never its own negative.

@@ -21,7 +21,13 @@ from pnpgap.training.models.logg3d import REFERENCE_PARAMS as LOGG3D_REFERENCE  
 from pnpgap.training.models.overlap_transformer import (  # noqa: E402
     REFERENCE_PARAMS as OT_REFERENCE,
 )
-from pnpgap.training.models.overlap_transformer import OverlapTransformer, range_image  # noqa: E402
+from pnpgap.training.models.overlap_transformer import (  # noqa: E402
+    UNUSED_REFERENCE_LAYERS,
+    OverlapTransformer,
+    bev_image,
+    range_image,
+    sensor_range_geometry,
+)
 from pnpgap.training.models.pointnetvlad import PointNetVLAD  # noqa: E402
 from pnpgap.training.models.registry import build_descriptor_model  # noqa: E402
 
@@ -51,6 +57,22 @@ def _one_thread() -> object:
     torch.set_num_threads(before)
 
 
+def _grads_after_a_step(model: torch.nn.Module, points: torch.Tensor) -> dict[str, float]:
+    """|grad| sum of every parameter at the second backward (the first step moves any
+    zero-initialised last layer, so the layers before it can get a gradient)."""
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.1)
+    target = torch.randn(points.shape[0], 256, generator=torch.Generator().manual_seed(1))
+    for _ in range(2):
+        optimizer.zero_grad()
+        (model(points) * target).sum().backward()
+        if _ == 0:
+            optimizer.step()
+    return {
+        name: 0.0 if p.grad is None else float(p.grad.abs().sum())
+        for name, p in model.named_parameters()
+    }
+
+
 @pytest.mark.parametrize("kind", sorted(TINY))
 def test_output_shape_unit_norm_and_gradients(kind: str) -> None:
     torch.manual_seed(0)
@@ -61,13 +83,34 @@ def test_output_shape_unit_norm_and_gradients(kind: str) -> None:
     assert descriptors.shape == (3, model.descriptor_dim) == (3, 256)
     assert torch.isfinite(descriptors).all()
     torch.testing.assert_close(descriptors.norm(dim=1), torch.ones(3), atol=1e-5, rtol=0)
-    descriptors.sum().backward()
-    grads = [p.grad for p in model.parameters() if p.requires_grad]
-    assert any(g is not None and g.abs().sum() > 0 for g in grads)
+    # Every parameter of every module learns, not just some of them.
+    dead = [name for name, total in _grads_after_a_step(model, points).items() if total == 0]
+    assert dead == []
     model.eval()
     with torch.no_grad():
         single = model(points[:1])
     assert single.shape == (1, 256)
+
+
+def test_pointnetvlad_authors_tnet_init_only_moves_the_last_bias() -> None:
+    torch.manual_seed(0)
+    model = PointNetVLAD(local_dim=64, clusters=8, tnet_init="authors").train()
+    grads = _grads_after_a_step(model, _cloud(3, 200))
+    tnet = {n: g for n, g in grads.items() if "tnet" in n}
+    assert {n for n, g in tnet.items() if g > 0} == {
+        "input_tnet.transform.bias",
+        "feature_tnet.transform.bias",
+    }
+    # Uy & Lee's init zeroes only the last transform layer: the rest keeps torch's init.
+    ours = PointNetVLAD(local_dim=64, clusters=8)
+    assert ours.hparams()["tnet_init"] == "uy-lee"
+    for tnet_module in (ours.input_tnet, ours.feature_tnet):
+        assert tnet_module is not None
+        assert all(float(p.detach().abs().sum()) == 0 for p in tnet_module.transform.parameters())
+        assert float(tnet_module.pointwise[0].weight.detach().abs().sum()) > 0
+        assert float(tnet_module.head[0].weight.detach().abs().sum()) > 0
+    with pytest.raises(ValueError, match="tnet_init"):
+        PointNetVLAD(tnet_init="zeros")
 
 
 @pytest.mark.parametrize("kind", sorted(TINY))
@@ -104,26 +147,74 @@ def test_pointnetvlad_full_size_matches_reference_exactly() -> None:
     assert _count(PointNetVLAD()) == 19_787_081
 
 
-def test_overlap_transformer_full_size_accounts_for_reference() -> None:
-    # The authors' class also builds layers it never calls; with those (and a 3-channel first
-    # conv, their factory's BEV input) the count is the reference 48,151,440 exactly.
-    unused = 128 * 900 * 256 + 256  # Linear(128*900, 256)
-    unused += 3 * (256 * 256 + 256)  # linear1-3
-    unused += 2 * (16 + 32 + 64 + 64 + 7 * 128)  # bn1-bn11
-    unused += 2 * 256 + 2 * 1024 + 3 * 2 * 256  # bnLast1, bnLast2, bnl1-3
-    unused += 2 * 256  # NetVLAD bn2
-    three_channel_stem = 2 * 16 * 5  # conv1 with 3 input channels instead of 1
-    ours = _count(OverlapTransformer())
-    assert ours == 18_455_696
-    assert ours + unused + three_channel_stem == OT_REFERENCE == 48_151_440
+# The authors' featureExtracter (BEV factory: channels=3) as its forward uses it: parameter
+# name -> (our parameter name, shape). Read from their networks/pipelines/overlap_transformer.py
+# and networks/aggregators/NetVLAD.py (NetVLADLoupe, add_batch_norm=False, gating on).
+_OT_USED: dict[str, tuple[str, tuple[int, ...]]] = {
+    "conv1.weight": ("encoder.0.weight", (16, 3, 5, 1)),
+    "conv2.weight": ("encoder.2.weight", (32, 16, 3, 1)),
+    "conv3.weight": ("encoder.4.weight", (64, 32, 3, 1)),
+    "conv4.weight": ("encoder.6.weight", (64, 64, 3, 1)),
+    "conv5.weight": ("encoder.8.weight", (128, 64, 2, 1)),
+    **{
+        f"conv{i}.weight": (f"encoder.{2 * (i - 1)}.weight", (128, 128, 1, 1)) for i in range(6, 12)
+    },
+    "convLast1.weight": ("expand.weight", (256, 128, 1, 1)),
+    **{
+        f"transformer_encoder.layers.0.{name}": (f"transformer.layers.0.{name}", shape)
+        for name, shape in (
+            ("self_attn.in_proj_weight", (768, 256)),
+            ("self_attn.in_proj_bias", (768,)),
+            ("self_attn.out_proj.weight", (256, 256)),
+            ("self_attn.out_proj.bias", (256,)),
+            ("linear1.weight", (1024, 256)),
+            ("linear1.bias", (1024,)),
+            ("linear2.weight", (256, 1024)),
+            ("linear2.bias", (256,)),
+            ("norm1.weight", (256,)),
+            ("norm1.bias", (256,)),
+            ("norm2.weight", (256,)),
+            ("norm2.bias", (256,)),
+        )
+    },
+    "convLast2.weight": ("fuse.weight", (1024, 512, 1, 1)),
+    "net_vlad.cluster_weights": ("netvlad.cluster_weights", (1024, 64)),
+    "net_vlad.cluster_biases": ("netvlad.cluster_bias", (64,)),
+    "net_vlad.cluster_weights2": ("netvlad.centroids", (1, 1024, 64)),
+    "net_vlad.hidden1_weights": ("netvlad.hidden_weights", (64 * 1024, 256)),
+    "net_vlad.bn2.weight": ("netvlad.output_bn.weight", (256,)),
+    "net_vlad.bn2.bias": ("netvlad.output_bn.bias", (256,)),
+    "net_vlad.context_gating.gating_weights": ("netvlad.gating.weight", (256, 256)),
+    "net_vlad.context_gating.gating_biases": ("netvlad.gating.bias", (256,)),
+}
+
+
+def test_overlap_transformer_matches_the_authors_layer_by_layer() -> None:
+    ours = dict(OverlapTransformer(projection="bev").named_parameters())
+    assert sorted(ours) == sorted(name for name, _ in _OT_USED.values())
+    for theirs, (name, shape) in _OT_USED.items():
+        assert tuple(ours[name].shape) == shape, theirs
+    # The unused layers are those the reference spec names (section h): the 29.49 M
+    # Linear(128*900, 256), linear1-3, bnl1-3 and bn1-bn11, plus bnLast1/2 (built, never called).
+    expected = {"linear", "linear1", "linear2", "linear3", "bnl1", "bnl2", "bnl3", "bnLast1"}
+    expected |= {"bnLast2"} | {f"bn{i}" for i in range(1, 12)}
+    assert {key.split(" ")[0] for key in UNUSED_REFERENCE_LAYERS} == expected
+    assert UNUSED_REFERENCE_LAYERS["linear (Linear 128*900 -> 256)"] == 29_491_456  # 29.49 M
+    used = sum(math.prod(shape) for _, shape in _OT_USED.values())
+    assert used == _count(OverlapTransformer(projection="bev")) == 18_456_368
+    assert used + sum(UNUSED_REFERENCE_LAYERS.values()) == OT_REFERENCE == 48_151_440
     assert math.isclose(OT_REFERENCE / 1e6, 48.2, abs_tol=0.05)  # the paper's 48.2 M
+    # The range-image model differs only by its 1-channel first convolution.
+    assert _count(OverlapTransformer()) == 18_456_368 - 2 * 16 * 5
 
 
 def test_logg3d_full_size_accounts_for_reference() -> None:
-    # Reference 8,834,583 = ours + the SOP head's unused fc1/fc2 (256-128-64) + the stem's
-    # fourth (intensity) input channel, 3^3 x 1 x 20.
+    # Reference 8,834,583 = ours + the SOP head's unused fc1/fc2 (256-128-64; the reference
+    # spec, section h: 41,152 parameters) + the stem's fourth (intensity) input channel,
+    # 3^3 x 1 x 20.
     ours = _count(LOGG3D())
     unused_fc = (256 * 128 + 128) + (128 * 64 + 64)
+    assert unused_fc == 41_152
     intensity_channel = 27 * 20
     assert ours + unused_fc + intensity_channel == LOGG3D_REFERENCE == 8_834_583
     assert abs(ours - LOGG3D_REFERENCE) / LOGG3D_REFERENCE < 0.005  # stated tolerance 0.5 %
@@ -162,9 +253,67 @@ def test_overlap_transformer_is_invariant_to_whole_column_yaw_shifts() -> None:
     torch.testing.assert_close(shifted, base, atol=1e-5, rtol=0)
 
 
-def test_overlap_transformer_rejects_other_heights() -> None:
-    with pytest.raises(ValueError, match="height must be 64"):
-        OverlapTransformer(height=32)
+def test_overlap_transformer_rejects_heights_the_conv_stack_cannot_reduce() -> None:
+    with pytest.raises(ValueError, match="height must be 27 to 1050"):
+        OverlapTransformer(height=16)
+    for rows in (27, 32, 128, 256):
+        OverlapTransformer(height=rows, width=8)
+
+
+def _ring_scan(elevations_deg: tuple[float, ...], columns: int = 360) -> torch.Tensor:
+    """One return per beam and column at 10 m: what a spinning unit sees inside a cylinder."""
+    pitch = torch.tensor(elevations_deg, dtype=torch.float64).deg2rad()[:, None]
+    yaw = torch.linspace(-math.pi, math.pi, columns + 1, dtype=torch.float64)[:-1][None, :]
+    points = torch.stack(
+        [
+            10 * torch.cos(pitch) * torch.cos(yaw),
+            10 * torch.cos(pitch) * torch.sin(yaw),
+            (10 * torch.sin(pitch)).expand(-1, columns),
+        ],
+        dim=-1,
+    )
+    return points.reshape(1, -1, 3).float()
+
+
+def test_range_image_geometry_comes_from_the_sensor() -> None:
+    from pnpgap.training.synth.lidar import VLP32_ELEVATIONS_DEG
+
+    scan = _ring_scan(VLP32_ELEVATIONS_DEG)
+    kitti = OverlapTransformer(width=90).project(scan)[0, 0]
+    # The KITTI geometry (64 rows, +3/-25 deg) clips the 5 beams above +3 deg into row 0 and
+    # merges the dense horizon beams: 24 of the 32 beams keep a row.
+    assert int(((kitti > 0).sum(dim=1) > 0).sum()) == 24
+    model = OverlapTransformer(width=90, sensor="vlp-32c")
+    assert (model.height, model.fov_up_deg, model.fov_down_deg) == (
+        124,
+        pytest.approx(15.645, abs=1e-3),
+        pytest.approx(-25.645, abs=1e-3),
+    )
+    image = model.project(scan)[0, 0]
+    assert int(((image > 0).sum(dim=1) > 0).sum()) == 32  # every beam its own row
+    assert model.hparams()["height"] == 124 and "sensor" not in model.hparams()
+    assert sensor_range_geometry("os1-128")["height"] == 128
+    assert sensor_range_geometry("vlp-16")["height"] == 32  # 16 beams, twice: the stack needs 27
+    with pytest.raises(ValueError, match="unknown sensor"):
+        OverlapTransformer(sensor="hdl-33")
+
+
+def test_bev_image_is_the_authors_projection() -> None:
+    points = torch.tensor([[[-4.0, -2.0, 0.0], [4.0, 2.0, 2.0], [0.1, 0.1, 1.0], [0.2, 0.15, 0.5]]])
+    image = bev_image(points, 8, 8)
+    assert image.shape == (1, 3, 8, 8)
+    # cell = extent / size: 1 m in x, 0.5 m in y; index floor(v / cell) + size / 2, clipped.
+    height, density, intensity = image[0]
+    assert height[4, 4] == 127  # highest of the two points in cell (4, 4): z 1.0 of 0..2
+    assert density[4, 4] == math.floor(math.log(3) / math.log(64) * 255)
+    assert height[0, 0] == 0 and density[0, 0] == math.floor(math.log(2) / math.log(64) * 255)
+    assert height[7, 7] == 255  # x = 4 -> row 8 clipped to 7; y = 2 -> column 8 clipped to 7
+    assert int((density > 0).sum()) == 3 and float(intensity.abs().sum()) == 0.0
+    model = OverlapTransformer(projection="bev", height=32, width=16).eval()
+    with torch.no_grad():
+        out = model(_cloud(2, 300))
+    assert out.shape == (2, 256)
+    assert model.project(_cloud(1, 10)).shape == (1, 3, 32, 16)
 
 
 # ------------------------------------------------------------------ LOGG3D's sparse convolutions

@@ -6,7 +6,11 @@ the output size, context gating) and the implementation the PointNetPGAP authors
 against (see shared notes, section h; 19,787,081 parameters there):
 
 * input T-Net (k=3) and feature T-Net (k=64): shared MLP k-64-128-1024, max pool, FC 1024-512-256,
-  FC 256 -> k*k initialised to zero so each transform starts as the identity (added eye);
+  FC 256 -> k*k. Uy & Lee (like PointNet) zero only that last layer, so each transform starts as
+  the identity (added eye) while the layers before it keep torch's default init and learn once
+  the last layer has moved. The compared implementation zeroes every T-Net parameter, BatchNorm
+  scales included; then every hidden activation stays 0 and only the last bias ever gets a
+  gradient. ``tnet_init="authors"`` reproduces that;
 * PointNet trunk: shared MLP 3-64-64 | feature transform | 64-64-128-1024, each Linear + BN + ReLU
   (ReLU after the last layer too);
 * NetVLADLoupe: soft assignment x W_c -> BN -> softmax, residuals sum_i a_ik (x_i - c_k), intra-
@@ -26,7 +30,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["ContextGating", "NetVLAD", "PointNetVLAD", "TNet"]
+__all__ = ["TNET_INITS", "ContextGating", "NetVLAD", "PointNetVLAD", "TNet"]
+
+#: T-Net initialisations: "uy-lee" zeroes the final transform layer only; "authors" zeroes
+#: every T-Net parameter as the compared implementation does (the T-Nets then never learn).
+TNET_INITS = ("uy-lee", "authors")
 
 
 def _mlp(widths: Sequence[int]) -> nn.Sequential:
@@ -40,16 +48,19 @@ def _mlp(widths: Sequence[int]) -> nn.Sequential:
 class TNet(nn.Module):
     """Predicts a k x k transform from a point set: (B, N, k) -> (B, k, k), identity at init."""
 
-    def __init__(self, k: int) -> None:
+    def __init__(self, k: int, init: str = "uy-lee") -> None:
         super().__init__()
+        if init not in TNET_INITS:
+            raise ValueError(f"unknown T-Net init {init!r}; choose one of {', '.join(TNET_INITS)}")
         self.k = k
         self.pointwise = _mlp((k, 64, 128, 1024))
         self.head = _mlp((1024, 512, 256))
         self.transform = nn.Linear(256, k * k)
-        # Zero init (as in the compared implementation) makes the first transform exactly eye(k).
-        for param in itertools.chain(
-            self.pointwise.parameters(), self.head.parameters(), self.transform.parameters()
-        ):
+        # A zero last layer makes the first transform exactly eye(k) under either init.
+        zeroed = [self.transform]
+        if init == "authors":
+            zeroed += [self.pointwise, self.head]
+        for param in itertools.chain.from_iterable(m.parameters() for m in zeroed):
             nn.init.zeros_(param)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, N, k) -> (B, k, k)
@@ -115,6 +126,8 @@ class PointNetVLAD(nn.Module):
         clusters: NetVLAD clusters K (paper: 64).
         use_tnet: input and feature T-Nets (on in the paper and the compared code).
         gating: context gating after the compression (on).
+        tnet_init: "uy-lee" (only the final transform layer zeroed, so the T-Nets learn) or
+            "authors" (every T-Net parameter zeroed, as the compared implementation).
     """
 
     def __init__(
@@ -124,8 +137,13 @@ class PointNetVLAD(nn.Module):
         clusters: int = 64,
         use_tnet: bool = True,
         gating: bool = True,
+        tnet_init: str = "uy-lee",
     ) -> None:
         super().__init__()
+        if tnet_init not in TNET_INITS:
+            raise ValueError(
+                f"unknown tnet_init {tnet_init!r}; choose one of {', '.join(TNET_INITS)}"
+            )
         if min(descriptor_dim, local_dim, clusters) < 1:
             raise ValueError(
                 "descriptor_dim, local_dim and clusters must be >= 1, got "
@@ -136,9 +154,10 @@ class PointNetVLAD(nn.Module):
         self.clusters = clusters
         self.use_tnet = use_tnet
         self.use_gating = gating
-        self.input_tnet = TNet(3) if use_tnet else None
+        self.tnet_init = tnet_init
+        self.input_tnet = TNet(3, tnet_init) if use_tnet else None
         self.trunk1 = _mlp((3, 64, 64))
-        self.feature_tnet = TNet(64) if use_tnet else None
+        self.feature_tnet = TNet(64, tnet_init) if use_tnet else None
         self.trunk2 = _mlp((64, 64, 128, local_dim))
         self.netvlad = NetVLAD(local_dim, clusters, descriptor_dim, gating)
 
@@ -167,4 +186,5 @@ class PointNetVLAD(nn.Module):
             "clusters": self.clusters,
             "use_tnet": self.use_tnet,
             "gating": self.use_gating,
+            "tnet_init": self.tnet_init,
         }
