@@ -1,8 +1,13 @@
 """The whole export chain behind ``pnpgap export``: checkpoint -> fp32 ONNX -> optional int8.
 
 File naming lives here so scripts and the command agree: fp32 goes to ``-o`` or beside the
-checkpoint; with int8, ``-o`` names the int8 file and the fp32 reference goes beside it. torch
-is imported only when :func:`export_model` runs, so the request checks work without it.
+checkpoint; with int8, ``-o`` names the int8 file and the fp32 reference goes beside it. That
+reference path was never asked for, so a model already there from another checkpoint is never
+replaced (maps built with it would stop loading): the export stops and says so. torch is
+imported only when :func:`export_model` runs, so the request checks work without it.
+
+int8 calibration uses training scans: ``--calibration``, else the first training sequence the
+checkpoint's config names that exists here; never the held-out sequence unless asked for.
 """
 
 from __future__ import annotations
@@ -11,7 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from pnpgap_infer.meta import ModelMeta, meta_path_for, read_model_meta
+from pnpgap_infer.errors import ModelFileError, PnpgapError
+from pnpgap_infer.meta import ModelMeta, file_sha256, meta_path_for, read_model_meta
 
 if TYPE_CHECKING:
     from .quantize import QuantizeReport
@@ -95,6 +101,46 @@ def export_paths(checkpoint: Path, output: Path | None, precision: str) -> tuple
     return output.with_name(stem + ".fp32.onnx"), output
 
 
+def _check_reference_path(fp32_path: Path, checkpoint: Path) -> None:
+    """Refuse to replace a model of another checkpoint at the implicit fp32 reference path."""
+    if not fp32_path.exists():
+        return
+    try:
+        existing = read_model_meta(fp32_path, verify_hash=False).checkpoint_sha256
+    except PnpgapError:
+        existing = None
+    if existing is not None and existing == file_sha256(checkpoint):
+        return  # a re-export of the same checkpoint
+    found = f"checkpoint sha256 {existing[:12]}" if existing else "no readable sidecar"
+    raise ModelFileError(
+        f"{fp32_path}: the int8 export writes its fp32 reference here, but this file holds "
+        f"another model ({found}; this checkpoint is {checkpoint}); move it away or choose "
+        "another -o so the reference lands elsewhere"
+    )
+
+
+def _training_calibration(checkpoint: Path) -> Path:
+    """The first training sequence of the checkpoint's config that exists on this machine."""
+    from pnpgap.training.checkpoint import load_checkpoint
+    from pnpgap.training.config import config_from_dict
+    from pnpgap.training.sequences import list_sequences
+
+    train_config = load_checkpoint(checkpoint).train_config
+    candidates: list[Path] = []
+    if train_config:
+        data = config_from_dict(train_config, str(checkpoint)).data
+        candidates = [p for p in data.sequence_paths("train") if p.is_dir()]
+    for entry in candidates:
+        try:
+            return list_sequences(entry)[0]
+        except PnpgapError:
+            continue
+    raise ValueError(
+        f"--precision int8 needs --calibration SEQUENCE (training scans): {checkpoint} names "
+        "no training sequence that exists here"
+    )
+
+
 def export_model(
     checkpoint: str | Path,
     output: str | Path | None = None,
@@ -102,6 +148,7 @@ def export_model(
     precision: str = "fp32",
     held_out: str | Path | None = None,
     calibration: str | Path | None = None,
+    calibrate_on_held_out: bool = False,
     show_progress: bool = False,
 ) -> ExportResult:
     """Export a checkpoint's descriptor network; with int8, also quantise and check recall.
@@ -111,13 +158,16 @@ def export_model(
         output: the ``.onnx`` to write (see :func:`export_paths` for the defaults).
         precision: ``"fp32"`` or ``"int8"``.
         held_out: int8 only: a sequence not used in training; Recall@1 must hold on it.
-        calibration: int8 only: sequence whose scans set activation ranges (default held_out).
+        calibration: int8 only: sequence whose scans set activation ranges (default: the
+            checkpoint's first training sequence found here).
+        calibrate_on_held_out: int8 only: allow ``calibration`` to be ``held_out`` itself.
         show_progress: progress bars during the int8 recall check.
 
     Raises:
         ValueError: see :func:`check_export_request`.
-        ModelFileError: unreadable checkpoint. ModelContractError: failed parity or int8 check
-            (nothing is left at the failing path).
+        ModelFileError: unreadable checkpoint, or the int8 export's fp32 reference path
+            holds a model of another checkpoint. ModelContractError: failed parity or int8
+            check (nothing is left at the failing path).
     """
     from .onnx_export import export_checkpoint
 
@@ -127,6 +177,10 @@ def export_model(
     calib = Path(calibration) if calibration is not None else None
     check_export_request(precision, out, held, calib)
     fp32_path, int8_path = export_paths(checkpoint, out, precision)
+    if int8_path is not None:
+        _check_reference_path(fp32_path, checkpoint)
+        if calib is None and not calibrate_on_held_out:
+            calib = _training_calibration(checkpoint)
     written = export_checkpoint(checkpoint, fp32_path)
     fp32_parity = read_model_meta(written).parity_max_abs_error
     report = None
@@ -134,7 +188,12 @@ def export_model(
         from .quantize import quantize_int8
 
         report = quantize_int8(
-            written, held, int8_path, calibration=calib, show_progress=show_progress
+            written,
+            held,
+            int8_path,
+            calibration=calib,
+            calibrate_on_held_out=calibrate_on_held_out,
+            show_progress=show_progress,
         )
         written = report.path
     return ExportResult(

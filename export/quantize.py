@@ -7,7 +7,9 @@ runs the convolutions with VNNI int8 kernels: about 1.45x less CPU per scan than
 
 A reduced-precision model must never be silently worse. Recall@1 of the fp32 and int8
 models is measured on a held-out sequence with the paper's protocol; a drop of more than
-``max_drop_pp`` percentage points is an error and no int8 file is left behind.
+``max_drop_pp`` percentage points is an error and no int8 file is left behind. The activation
+ranges are calibrated on other scans (training data): calibrating on the sequence that then
+judges the model would fit the ranges to the test, so it is refused unless asked for.
 """
 
 from __future__ import annotations
@@ -91,6 +93,13 @@ def _calibration_scans(sequence_path: Path, meta: ModelMeta) -> npt.NDArray[np.f
     )
 
 
+def _same_sequence(first: Path, second: Path) -> bool:
+    """Whether two sequence paths load the same folder (``SEQ`` and ``SEQ/extracted`` do)."""
+    from pnpgap.training.sequences import load_sequence
+
+    return load_sequence(first).root.resolve() == load_sequence(second).root.resolve()
+
+
 def _input_layers(model_path: Path) -> list[str]:
     """Names of the Conv nodes that read the point coordinates (the first Conv of the graph)."""
     import onnx
@@ -129,6 +138,7 @@ def quantize_int8(
     out_path: str | Path | None = None,
     *,
     calibration: str | Path | None = None,
+    calibrate_on_held_out: bool = False,
     max_drop_pp: float = MAX_RECALL_DROP_PP,
     show_progress: bool = False,
 ) -> QuantizeReport:
@@ -139,8 +149,10 @@ def quantize_int8(
             :func:`pnpgap.export.onnx_export.export_descriptor`.
         held_out: a sequence folder not used in training (any format ``load_sequence`` reads).
         out_path: the int8 file; default ``<stem>.int8.onnx`` beside ``fp32_path``.
-        calibration: sequence whose scans set the activation ranges; default ``held_out``
-            (calibration only fixes value ranges, it learns nothing).
+        calibration: sequence whose scans set the activation ranges: training data, or any
+            sequence other than ``held_out``. Required unless ``calibrate_on_held_out``.
+        calibrate_on_held_out: allow calibrating on ``held_out`` itself (then the recall
+            check judges ranges fitted to its own scans: optimistic).
         max_drop_pp: largest allowed Recall@1 drop, percentage points.
         show_progress: progress bars while embedding the sequence.
 
@@ -151,6 +163,8 @@ def quantize_int8(
         ModelContractError: the drop exceeds ``max_drop_pp`` (no int8 file is kept), or the
             input is not an fp32 model.
         ModelFileError: missing/invalid model or sidecar. DatasetError: unreadable sequence.
+        ValueError: no calibration sequence, or calibration on ``held_out`` without
+            ``calibrate_on_held_out``.
     """
     from pnpgap.training.evaluation.runner import (
         compute_descriptors,
@@ -169,7 +183,19 @@ def quantize_int8(
     if target.suffix != ".onnx" or target.resolve() == fp32_path.resolve():
         raise ValueError(f"{target}: the int8 file must be a new .onnx path beside the fp32 one")
     sequence = load_sequence(held_out)
-    scans = _calibration_scans(Path(calibration or held_out), meta)
+    if calibration is None and not calibrate_on_held_out:
+        raise ValueError(
+            f"int8 calibration of {fp32_path} needs --calibration SEQUENCE: training scans or "
+            f"any sequence other than the held-out {held_out} that judges the model"
+        )
+    calibration = Path(calibration) if calibration is not None else Path(held_out)
+    if not calibrate_on_held_out and _same_sequence(calibration, Path(held_out)):
+        raise ValueError(
+            f"--calibration {calibration} is the held-out sequence {held_out}: its Recall@1 "
+            "would judge ranges fitted to its own scans; calibrate on training scans, or pass "
+            "--calibrate-on-held-out to accept that"
+        )
+    scans = _calibration_scans(calibration, meta)
 
     # The temporary int8 file gets a sidecar of its own so the runtime can load it for the
     # recall check; that sidecar is removed whatever happens, the final one is written after.
@@ -213,6 +239,7 @@ def quantize_int8(
         extra={
             **int8_meta.extra,
             "held_out_sequence": sequence.name,
+            "calibration_sequence": str(calibration),
             "held_out_queries": fp32_result.num_counted,
             "recall_at_1_fp32": fp32_result.recall_at_1,
             "recall_at_1_int8": int8_result.recall_at_1,

@@ -44,7 +44,12 @@ def test_int8_kept_with_recall_report(
     sequence = make_corridor(
         tmp_path / "held_out", length=12, window=4, world_points=3000, radius_m=10.0
     )
-    report = quantize_int8(fp32_model, sequence, tmp_path / "model.int8.onnx")
+    calibration = make_corridor(
+        tmp_path / "train", length=12, window=4, world_points=3000, radius_m=10.0, seed=5
+    )
+    report = quantize_int8(
+        fp32_model, sequence, tmp_path / "model.int8.onnx", calibration=calibration
+    )
     assert report.path.is_file()
     assert report.num_queries > 0
     assert report.drop_pp <= 1.0
@@ -55,6 +60,7 @@ def test_int8_kept_with_recall_report(
     assert meta.precision == "int8"
     assert meta.extra["recall_at_1_int8"] == report.recall_at_1_int8
     assert meta.extra["quantized_from_onnx_sha256"] == read_model_meta(fp32_model).onnx_sha256
+    assert meta.extra["calibration_sequence"] == str(calibration)
     int8 = DescriptorModel.from_files(report.path, threads=1)
     fp32 = DescriptorModel.from_files(fp32_model, threads=1)
     scans = (np.random.default_rng(1).standard_normal((2, NUM_POINTS, 3)) * 5).astype(np.float32)
@@ -64,6 +70,7 @@ def test_int8_kept_with_recall_report(
         "held_out",
         "model.int8.json",
         "model.int8.onnx",
+        "train",
     ]
 
 
@@ -85,7 +92,7 @@ def test_int8_refused_when_recall_drops(
     )
     out = tmp_path / "model.int8.onnx"
     with pytest.raises(ModelContractError, match=r"10\.00 points below fp32"):
-        quantize_int8(fp32_model, sequence, out)
+        quantize_int8(fp32_model, sequence, out, calibrate_on_held_out=True)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["held_out"]
 
 
@@ -96,6 +103,21 @@ def test_int8_rejects_bad_arguments(
         tmp_path / "held_out", length=12, window=4, world_points=3000, radius_m=10.0
     )
     with pytest.raises(ValueError, match=r"new \.onnx path"):
-        quantize_int8(fp32_model, sequence, fp32_model)
+        quantize_int8(fp32_model, sequence, fp32_model, calibrate_on_held_out=True)
     with pytest.raises(ValueError, match="max_drop_pp"):
-        quantize_int8(fp32_model, sequence, max_drop_pp=-1.0)
+        quantize_int8(fp32_model, sequence, max_drop_pp=-1.0, calibrate_on_held_out=True)
+
+
+def test_int8_refuses_calibration_on_the_judged_sequence(
+    make_corridor: Callable[..., Path], fp32_model: Path, tmp_path: Path
+) -> None:
+    sequence = make_corridor(
+        tmp_path / "held_out", length=12, window=4, world_points=3000, radius_m=10.0
+    )
+    out = tmp_path / "model.int8.onnx"
+    with pytest.raises(ValueError, match="--calibration"):
+        quantize_int8(fp32_model, sequence, out)
+    # The same folder spelled differently is still the held-out sequence.
+    with pytest.raises(ValueError, match="--calibrate-on-held-out"):
+        quantize_int8(fp32_model, sequence, out, calibration=tmp_path / "." / "held_out")
+    assert not out.exists()

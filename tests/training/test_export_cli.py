@@ -103,6 +103,7 @@ def test_int8_export_reports_recall(checkpoint: Path, tmp_path: Path) -> None:
             "int8",
             "--held-out",
             str(sequence),
+            "--calibrate-on-held-out",
         ],
     )
     assert result.exit_code == 0, result.output

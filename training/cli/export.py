@@ -52,7 +52,15 @@ def export_command(
         exists=True,
         file_okay=False,
         dir_okay=True,
-        help="int8 only: sequence whose scans calibrate activation ranges (default: held-out).",
+        help=(
+            "int8 only: sequence whose scans calibrate activation ranges (default: the "
+            "checkpoint's first training sequence found here; never the held-out one)."
+        ),
+    ),
+    calibrate_on_held_out: bool = typer.Option(
+        False,
+        "--calibrate-on-held-out",
+        help="int8 only: allow calibrating on the held-out sequence itself (optimistic check).",
     ),
 ) -> None:
     """Export the descriptor network of a checkpoint to ONNX, check parity, write the sidecar.
@@ -80,9 +88,17 @@ def export_command(
     import_torch_side("pnpgap.export.onnx_export", what="pnpgap export", hint=EXPORT_HINT)
     from pnpgap.export.pipeline import export_model
 
-    result = export_model(
-        checkpoint, output, precision=precision, held_out=held_out, calibration=calibration
-    )
+    try:
+        result = export_model(
+            checkpoint,
+            output,
+            precision=precision,
+            held_out=held_out,
+            calibration=calibration,
+            calibrate_on_held_out=calibrate_on_held_out,
+        )
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from err
     meta, out_path = result.meta, result.model_path
     rows: list[tuple[str, str]] = []
     if result.quantize is not None:
