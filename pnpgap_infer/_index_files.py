@@ -13,7 +13,9 @@ import logging
 import os
 import re
 import shutil
-from contextlib import suppress
+import stat
+import zipfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,19 +29,24 @@ from .errors import IndexMismatchError
 __all__ = [
     "DATABASE_KIND",
     "FORMAT_VERSION",
+    "MAX_MANIFEST_BYTES",
     "MODEL_SUFFIX",
+    "READABLE_FORMAT_VERSIONS",
+    "DataFileVanished",
     "check_faiss_name_free",
     "copy_model_beside",
     "encode_ids",
     "encode_metadata",
     "fsync_dir",
     "generation_pattern",
+    "is_database_manifest",
     "link_current_faiss",
     "map_model_path",
     "parse_ids",
     "parse_metadata",
-    "read_data_file",
+    "read_data_files",
     "read_manifest",
+    "read_regular_file",
     "remove_other_generations",
     "sha256_of",
     "write_durable",
@@ -48,7 +55,12 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 DATABASE_KIND = "pnpgap-place-database"
-FORMAT_VERSION = 1
+# 2: place ids as JSON lines (1: plain lines, which a Unicode line break inside an id split)
+FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
+MAX_MANIFEST_BYTES = 1 << 20  # a manifest is ~2 KB; anything this large is not one
+_MAX_DESCRIPTOR_DIM = 1 << 16
+_NPY_HEADER_SLACK = 1 << 16  # the .npy header limit of numpy's own reader
 MODEL_SUFFIX = ".model.onnx"  # map/index.model.onnx (+ index.model.json): the map's own model
 
 
@@ -80,7 +92,12 @@ def generation_pattern(stem: str) -> re.Pattern[str]:
 
 
 def remove_other_generations(folder: Path, stem: str, keep: set[str]) -> None:
-    """Delete older generations and leftovers of crashed saves (after the commit)."""
+    """Delete older generations and leftovers of crashed saves (after the commit).
+
+    Runs under the database's writer lock, so no other writer has files in flight here.
+    Readers never need the deleted files: a load opens every data file it reads right after
+    reading the manifest, and retries with the new manifest when one vanished first.
+    """
     pattern = generation_pattern(stem)
     for entry in folder.iterdir():
         stale = pattern.match(entry.name) and entry.name not in keep
@@ -88,8 +105,12 @@ def remove_other_generations(folder: Path, stem: str, keep: set[str]) -> None:
             entry.name.startswith(f".{stem}.faiss.") and entry.name.endswith(".link")
         )
         if stale or leftover:
-            with suppress(FileNotFoundError):
+            try:
                 entry.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError as err:  # open elsewhere (Windows) or read-only: the next save retries
+                logger.debug("could not delete %s yet: %s", entry, err)
 
 
 def link_current_faiss(link: Path, target_name: str) -> None:
@@ -182,8 +203,99 @@ _MANIFEST_KEYS = {
 }
 
 
+def read_regular_file(
+    path: Path, *, expected_bytes: int | None = None, max_bytes: int | None = None
+) -> bytes:
+    """The bytes of a plain file, checked before anything is allocated for them.
+
+    A FIFO, a device (``/dev/zero``) or a folder would hang or never end, so the file is opened
+    without blocking and its type and real size come from ``fstat`` first; the size must equal
+    ``expected_bytes`` (the manifest's) and stay within ``max_bytes``.
+
+    Raises:
+        FileNotFoundError: there is no such file (callers decide what that means).
+        IndexMismatchError: not a regular file, the wrong size, unreadable, or a bad name.
+    """
+    try:
+        fd = os.open(path, _READ_FLAGS)
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError) as err:  # ValueError: a NUL in the name
+        raise IndexMismatchError(f"{path}: cannot be opened ({err})") from err
+    try:
+        size = _regular_size(path, fd)
+        if expected_bytes is not None and size != expected_bytes:
+            raise IndexMismatchError(
+                f"{path}: {size} bytes, the manifest says {expected_bytes} (truncated or replaced?)"
+            )
+        if max_bytes is not None and size > max_bytes:
+            raise IndexMismatchError(
+                f"{path}: {size} bytes, more than the {max_bytes} bytes this file may have"
+            )
+        return _read_exactly(path, fd, size)
+    finally:
+        os.close(fd)
+
+
+# Non-blocking, so that opening a FIFO returns at once (and fstat then refuses it)
+_READ_FLAGS = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0)
+
+
+def _regular_size(path: Path, fd: int) -> int:
+    info = os.fstat(fd)
+    if not stat.S_ISREG(info.st_mode):
+        raise IndexMismatchError(
+            f"{path}: not a regular file (a FIFO, device or folder); database files are plain files"
+        )
+    return int(info.st_size)
+
+
+def _read_exactly(path: Path, fd: int, size: int) -> bytes:
+    chunks: list[bytes] = []
+    left = size
+    try:
+        while left:
+            chunk = os.read(fd, min(left, 1 << 24))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            left -= len(chunk)
+    except OSError as err:
+        raise IndexMismatchError(f"{path}: cannot be read ({err})") from err
+    if left:
+        raise IndexMismatchError(f"{path}: only {size - left} of {size} bytes could be read")
+    return b"".join(chunks)
+
+
+def _decode_manifest(manifest_path: Path, raw: bytes) -> Any:
+    try:
+        return json.loads(raw)
+    except (ValueError, UnicodeDecodeError, RecursionError) as err:
+        # ValueError covers JSONDecodeError and integers past Python's digit limit
+        reason = "nested too deeply" if isinstance(err, RecursionError) else str(err)
+        raise IndexMismatchError(
+            f"{manifest_path}: not a pnpgap database manifest (invalid JSON: {reason})"
+        ) from err
+
+
+def is_database_manifest(path: Path) -> bool:
+    """Whether ``path`` is a plain file holding a pnpgap database manifest (never raises)."""
+    try:
+        manifest = _decode_manifest(path, read_regular_file(path, max_bytes=MAX_MANIFEST_BYTES))
+    except (OSError, IndexMismatchError):
+        return False
+    return isinstance(manifest, dict) and manifest.get("kind") == DATABASE_KIND
+
+
 def read_manifest(manifest_path: Path) -> dict[str, Any]:
-    if not manifest_path.is_file():
+    """The manifest at ``manifest_path``, with the types and ranges of its keys checked.
+
+    Raises:
+        IndexMismatchError: no manifest there, or one that is not a readable pnpgap manifest.
+    """
+    try:
+        raw = read_regular_file(manifest_path, max_bytes=MAX_MANIFEST_BYTES)
+    except FileNotFoundError as err:
         beside = manifest_path.with_suffix(".faiss")
         hint = (
             f" ({beside} exists but has no manifest: raw FAISS files are not accepted)"
@@ -192,13 +304,8 @@ def read_manifest(manifest_path: Path) -> dict[str, Any]:
         )
         raise IndexMismatchError(
             f"{manifest_path}: place database not found (expected its manifest here){hint}"
-        )
-    try:
-        manifest = json.loads(manifest_path.read_bytes())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise IndexMismatchError(
-            f"{manifest_path}: not a pnpgap database manifest (invalid JSON: {err})"
         ) from err
+    manifest = _decode_manifest(manifest_path, raw)
     if not isinstance(manifest, dict) or manifest.get("kind") != DATABASE_KIND:
         found = manifest.get("kind") if isinstance(manifest, dict) else type(manifest).__name__
         raise IndexMismatchError(
@@ -209,78 +316,259 @@ def read_manifest(manifest_path: Path) -> dict[str, Any]:
         if not isinstance(manifest.get(key), kind) or isinstance(manifest.get(key), bool):
             raise IndexMismatchError(
                 f"{manifest_path}: manifest key {key!r} must be a {kind.__name__}, found "
-                f"{manifest.get(key)!r}"
+                f"{_short(manifest.get(key))}"
             )
-    if manifest["format_version"] != FORMAT_VERSION:
+    if manifest["format_version"] not in READABLE_FORMAT_VERSIONS:
         raise IndexMismatchError(
             f"{manifest_path}: database format_version {manifest['format_version']}, this "
-            f"pnpgap reads {FORMAT_VERSION}"
+            f"pnpgap reads {list(READABLE_FORMAT_VERSIONS)}; upgrade pnpgap"
         )
     if manifest["metric"] != METRIC:
         raise IndexMismatchError(
-            f"{manifest_path}: metric {manifest['metric']!r}, expected {METRIC!r}"
+            f"{manifest_path}: metric {_short(manifest['metric'])}, expected {METRIC!r}"
         )
+    limits = {
+        "descriptor_dim": (1, _MAX_DESCRIPTOR_DIM),
+        "count": (0, None),
+        "generation": (0, None),
+    }
+    for key, (low, high) in limits.items():
+        value = manifest[key]
+        if value < low or (high is not None and value > high):
+            expected = f">= {low}" if high is None else f"in {low}..{high}"
+            raise IndexMismatchError(
+                f"{manifest_path}: manifest key {key!r} must be {expected}, found {value}"
+            )
     return manifest
 
 
-def read_data_file(manifest_path: Path, files: dict[str, Any], key: str) -> bytes:
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else f"{text[:77]}..."
+
+
+class DataFileVanished(Exception):
+    """A data file named by the manifest was not there when opened (a writer may have just
+    committed a newer generation and deleted it); the loader re-reads the manifest."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(str(path))
+        self.path = path
+
+
+def _data_file_entry(manifest_path: Path, files: Mapping[str, Any], key: str) -> dict[str, Any]:
     entry = files.get(key)
     if not isinstance(entry, dict) or not isinstance(entry.get("name"), str):
         raise IndexMismatchError(f"{manifest_path}: manifest lacks the {key!r} data file entry")
     name: str = entry["name"]
-    if Path(name).name != name:
-        raise IndexMismatchError(f"{manifest_path}: data file name {name!r} must be a bare name")
-    data_path = manifest_path.parent / name
+    if (
+        not name
+        or "\x00" in name
+        or "/" in name
+        or "\\" in name
+        or name in (".", "..")
+        or Path(name).name != name
+    ):
+        raise IndexMismatchError(
+            f"{manifest_path}: data file name {_short(name)} must be a bare file name"
+        )
+    size = entry.get("bytes")
+    if not isinstance(size, int) or isinstance(size, bool) or size < 0:
+        raise IndexMismatchError(
+            f"{manifest_path}: the {key!r} entry's bytes must be a count, found {_short(size)}"
+        )
+    if not isinstance(entry.get("sha256"), str):
+        raise IndexMismatchError(f"{manifest_path}: the {key!r} entry lacks its sha256")
+    return entry
+
+
+def read_data_files(
+    manifest_path: Path, files: Mapping[str, Any], keys: Sequence[str]
+) -> dict[str, bytes]:
+    """The checked bytes of the data files ``keys`` of one manifest.
+
+    Every file is opened first, all together, right after the manifest was read: once open,
+    a file stays readable even when a writer deletes it, so a load only races a commit in
+    that short window, which :class:`DataFileVanished` reports.
+
+    Raises:
+        DataFileVanished: a named file is missing.
+        IndexMismatchError: a bad entry, or a file whose type, size or sha256 is wrong.
+    """
+    entries = {key: _data_file_entry(manifest_path, files, key) for key in keys}
+    opened: dict[str, int] = {}
     try:
-        data = data_path.read_bytes()
-    except FileNotFoundError as err:
+        for key, entry in entries.items():
+            data_path = manifest_path.parent / entry["name"]
+            try:
+                opened[key] = os.open(data_path, _READ_FLAGS)
+            except FileNotFoundError as err:
+                raise DataFileVanished(data_path) from err
+            except OSError as err:
+                raise IndexMismatchError(f"{data_path}: cannot be opened ({err})") from err
+        payloads: dict[str, bytes] = {}
+        for key, entry in entries.items():
+            data_path = manifest_path.parent / entry["name"]
+            size = _regular_size(data_path, opened[key])
+            if size != entry["bytes"]:
+                raise IndexMismatchError(
+                    f"{data_path}: {size} bytes, the manifest says {entry['bytes']} (truncated?)"
+                )
+            data = _read_exactly(data_path, opened[key], size)
+            if sha256_of(data) != entry["sha256"]:
+                raise IndexMismatchError(
+                    f"{data_path}: content does not match the sha256 in {manifest_path} "
+                    "(corrupted or replaced)"
+                )
+            payloads[key] = data
+        return payloads
+    finally:
+        for fd in opened.values():
+            os.close(fd)
+
+
+def check_npz(
+    path: Path, data: bytes, expected: Mapping[str, tuple[str, tuple[int | None, ...]]]
+) -> None:
+    """Check an NPZ of plain arrays before numpy allocates anything for it.
+
+    ``expected`` maps each array name to its allowed dtype kinds (``"f"``, ``"iu"``, ``"b"``)
+    and shape (``None``: any length on that axis). pnpgap writes NPZs uncompressed, so a
+    compressed member (a zip bomb) is refused, and each member's ``.npy`` header must
+    describe exactly the bytes the member holds: numpy then allocates no more than the
+    file's own size.
+
+    Raises:
+        IndexMismatchError: a bad zip, other members, compression, strings or objects, or a
+            shape that disagrees with ``expected`` or with the member's size.
+    """
+    wanted = {f"{name}.npy": name for name in expected}
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            members = archive.infolist()
+            names = sorted(info.filename for info in members)
+            if names != sorted(wanted):
+                raise IndexMismatchError(
+                    f"{path}: holds {_short(names[:8])}, expected the arrays {sorted(expected)}"
+                )
+            for info in members:
+                name = wanted[info.filename]
+                if info.compress_type != zipfile.ZIP_STORED or info.file_size != info.compress_size:
+                    raise IndexMismatchError(
+                        f"{path}: array {name!r} is compressed; pnpgap writes NPZs uncompressed"
+                    )
+                with archive.open(info) as member:
+                    version = np.lib.format.read_magic(member)
+                    if version == (1, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(member)
+                    elif version == (2, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(member)
+                    else:
+                        raise IndexMismatchError(
+                            f"{path}: array {name!r} has .npy version {version}, expected 1.0"
+                        )
+                    header_bytes = member.tell()
+                _check_npy_member(path, name, shape, dtype, info.file_size - header_bytes, expected)
+    except IndexMismatchError:
+        raise
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, ValueError, OSError, EOFError) as err:
+        raise IndexMismatchError(f"{path}: not a readable NPZ archive ({err})") from err
+    except (KeyError, NotImplementedError, RuntimeError, TypeError) as err:
+        raise IndexMismatchError(f"{path}: not a readable NPZ archive ({err!r})") from err
+
+
+def _check_npy_member(
+    path: Path,
+    name: str,
+    shape: tuple[int, ...],
+    dtype: np.dtype[Any],
+    body_bytes: int,
+    expected: Mapping[str, tuple[str, tuple[int | None, ...]]],
+) -> None:
+    kinds, expected_shape = expected[name]
+    if dtype.hasobject or dtype.kind not in kinds or dtype.fields is not None:
         raise IndexMismatchError(
-            f"{data_path}: missing; the manifest {manifest_path} names it (files moved or deleted?)"
-        ) from err
-    if len(data) != entry.get("bytes"):
-        raise IndexMismatchError(
-            f"{data_path}: {len(data)} bytes, the manifest says {entry.get('bytes')} (truncated?)"
+            f"{path}: array {name!r} holds {dtype}, expected {_kind_names(kinds)}"
         )
-    if sha256_of(data) != entry.get("sha256"):
+    if len(shape) != len(expected_shape) or any(
+        want is not None and got != want for got, want in zip(shape, expected_shape, strict=True)
+    ):
+        shown = tuple("N" if want is None else want for want in expected_shape)
+        raise IndexMismatchError(f"{path}: {name} has shape {shape}, expected {shown}")
+    needed = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+    if needed != body_bytes:
         raise IndexMismatchError(
-            f"{data_path}: content does not match the sha256 in {manifest_path} (corrupted or "
-            "replaced)"
+            f"{path}: array {name!r} claims {needed} bytes but holds {body_bytes}"
         )
-    return data
+
+
+def _kind_names(kinds: str) -> str:
+    names = {"f": "floats", "i": "integers", "u": "unsigned integers", "b": "booleans"}
+    return " or ".join(names[kind] for kind in kinds)
 
 
 def parse_metadata(
     path: Path, data: bytes, count: int
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.int32]]:
+    check_npz(
+        path,
+        data,
+        {"poses": ("f", (count, 3)), "timestamps": ("f", (count,)), "segments": ("iu", (count,))},
+    )
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as archive:
             arrays = {name: archive[name] for name in ("poses", "timestamps", "segments")}
-    except (ValueError, OSError, KeyError, EOFError) as err:
+    except (ValueError, OSError, KeyError, EOFError, zipfile.BadZipFile) as err:
         raise IndexMismatchError(f"{path}: not a readable metadata archive ({err})") from err
-    expected = {"poses": (count, 3), "timestamps": (count,), "segments": (count,)}
-    for name, shape in expected.items():
-        if arrays[name].shape != shape:
-            raise IndexMismatchError(
-                f"{path}: {name} has shape {arrays[name].shape}, expected {shape}"
-            )
+    segments = arrays["segments"]
+    if segments.size and (
+        int(segments.min()) < np.iinfo(np.int32).min or int(segments.max()) > np.iinfo(np.int32).max
+    ):
+        raise IndexMismatchError(f"{path}: segments do not fit 32-bit integers")
     return (
         arrays["poses"].astype(np.float64),
         arrays["timestamps"].astype(np.float64),
-        arrays["segments"].astype(np.int32),
+        segments.astype(np.int32),
     )
 
 
 def encode_ids(ids: list[str]) -> bytes:
-    """Place ids as UTF-8 text, one per line (ids never contain line breaks)."""
-    return "".join(f"{scan_id}\n" for scan_id in ids).encode("utf-8")
+    """Place ids as JSON lines, ASCII only (format 2).
+
+    Every character that any line splitter treats as a break (``\f``, ``\x85``, ``\u2028``...)
+    and every lone surrogate (a non-UTF-8 file name decoded by Python) is escaped, so each
+    line holds exactly one id and the file is valid UTF-8.
+    """
+    return "".join(json.dumps(scan_id, ensure_ascii=True) + "\n" for scan_id in ids).encode("ascii")
 
 
-def parse_ids(path: Path, data: bytes, count: int) -> list[str]:
-    """Inverse of :func:`encode_ids`, checking there are ``count`` distinct ids."""
-    try:
-        ids = data.decode("utf-8").splitlines()
-    except UnicodeDecodeError as err:
-        raise IndexMismatchError(f"{path}: place ids are not UTF-8 text") from err
+def parse_ids(
+    path: Path, data: bytes, count: int, format_version: int = FORMAT_VERSION
+) -> list[str]:
+    """Inverse of :func:`encode_ids` (format 1: plain UTF-8 lines), checking there are
+    ``count`` distinct ids."""
+    if format_version == 1:
+        try:
+            ids = data.decode("utf-8").splitlines()
+        except UnicodeDecodeError as err:
+            raise IndexMismatchError(f"{path}: place ids are not UTF-8 text") from err
+    else:
+        lines = data.split(b"\n")
+        if lines[-1] != b"":
+            raise IndexMismatchError(f"{path}: place ids do not end with a line break (truncated?)")
+        ids = []
+        for number, line in enumerate(lines[:-1], start=1):
+            try:
+                scan_id = json.loads(line)
+            except (ValueError, UnicodeDecodeError, RecursionError) as err:
+                raise IndexMismatchError(
+                    f"{path}: line {number} is not a JSON string (place ids are JSON lines)"
+                ) from err
+            if not isinstance(scan_id, str) or not scan_id:
+                raise IndexMismatchError(
+                    f"{path}: line {number} holds {_short(scan_id)}, expected a non-empty string"
+                )
+            ids.append(scan_id)
     if len(ids) != count or len(set(ids)) != count:
         raise IndexMismatchError(
             f"{path}: {len(ids)} place ids ({len(set(ids))} distinct), expected {count}"

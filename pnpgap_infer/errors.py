@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 __all__ = [
+    "ConcurrentWriteError",
     "DatasetError",
     "EmptyScanError",
     "IndexMismatchError",
@@ -36,6 +37,10 @@ class EmptyScanError(ScanFormatError):
 
 class IndexMismatchError(PnpgapError):
     """A database does not belong to the model, has the wrong dimension or inconsistent files."""
+
+
+class ConcurrentWriteError(PnpgapError):
+    """Another process holds a database's writer lock, or saved it since this copy was loaded."""
 
 
 class ProviderError(PnpgapError):

@@ -10,12 +10,13 @@ manifest that names them::
     map/index.faiss          symlink to the current generation's FAISS file (a hard link or
                              a copy where symlinks are unavailable): ``faiss.read_index`` opens it
     map/index.g000007.faiss  the FAISS index (row r = the r-th added place)
-    map/index.g000007.ids    place ids, one per line (UTF-8 text)
+    map/index.g000007.ids    place ids, one JSON string per line (ASCII; format 1: plain lines)
     map/index.g000007.npz    poses (N, 3) float64, timestamps (N,) float64 seconds,
                              segments (N,) int32 (NaN / INT32_MIN mean "not given"); no pickle
     map/index.g000007.sig.npz  stage-2 data per place (see :mod:`pnpgap_infer.verify.store`)
     map/index.model.onnx     the model that made the descriptors, with its sidecar
     map/index.model.json     ``index.model.json``: a copied map loads with no ``--model``
+    map/.index.lock          the writer lock (see *Processes*)
 
 **Crash safety.** ``save`` writes the next generation's data files under new names and fsyncs
 them, then writes the manifest to a temporary file, fsyncs it and switches with one atomic
@@ -24,12 +25,25 @@ the previous manifest with its (untouched) files or the new one: never a mix. Re
 through the manifest; ``index.faiss`` is re-pointed (again by an atomic rename) right after
 the commit, for tools that open the FAISS file directly.
 
+A failed save (disk full, quota, an exception) deletes the files it wrote itself.
+
 **Threads.** Any number of threads may call :meth:`PlaceDatabase.search`, ``len()`` and
 :meth:`PlaceDatabase.save` at once (FAISS searches release the GIL and run in parallel);
 :meth:`PlaceDatabase.add` takes an exclusive lock, so a query sees the database either before
 or after an add, never half of one. A save holds the shared lock only while it copies the
 database into memory (~0.1 s per 50k places), then writes the files without it; it saves the
-state of that moment. Several processes writing the same files are not supported.
+state of that moment.
+
+**Processes.** Any number of processes may load a database while one writes it. A save takes
+the database's writer lock (:mod:`pnpgap_infer.locking`, an OS lock on ``map/.index.lock``),
+waiting up to ``lock_timeout_s`` for another writer, and refuses
+(:class:`~pnpgap_infer.errors.ConcurrentWriteError`) to replace a generation that another
+writer saved after this copy was loaded or last saved, since that would drop its places. A
+writer that wants the map to itself for a whole session loads with ``lock=True`` (or calls
+:meth:`PlaceDatabase.acquire_writer_lock`): other writers then fail at once instead of at
+their save. Clean-up runs under the lock, so it never deletes another writer's files in
+flight. A load opens all data files right after reading the manifest and, when a commit
+deleted one first, reads the new manifest again (a bounded number of times).
 """
 
 from __future__ import annotations
@@ -37,20 +51,27 @@ from __future__ import annotations
 import json
 import logging
 import math
+import numbers
 import os
 import threading
+import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from contextlib import suppress
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from ._faiss_check import check_faiss_bytes
 from ._index_files import (
     DATABASE_KIND,
     FORMAT_VERSION,
+    DataFileVanished,
     check_faiss_name_free,
+    check_npz,
     copy_model_beside,
     encode_ids,
     encode_metadata,
@@ -60,7 +81,7 @@ from ._index_files import (
     map_model_path,
     parse_ids,
     parse_metadata,
-    read_data_file,
+    read_data_files,
     read_manifest,
     remove_other_generations,
     sha256_of,
@@ -68,8 +89,10 @@ from ._index_files import (
 )
 from ._index_memory import NO_SEGMENT, MetadataColumns, ReadWriteLock, as_column
 from .contract import DESCRIPTOR_DIM, METRIC
-from .errors import IndexMismatchError, ModelContractError
+from .errors import ConcurrentWriteError, IndexMismatchError, ModelContractError
 from .hints import needs
+from .locking import DEFAULT_SAVE_LOCK_TIMEOUT_S, DatabaseLock
+from .verify.scan_context import ScanContextConfig
 from .verify.score import DEFAULT_CALIBRATION, ScoreCalibration
 from .verify.store import PlaceSignature, SignatureStore, VerificationSpec
 
@@ -90,6 +113,11 @@ logger = logging.getLogger(__name__)
 INDEX_TYPES = ("flat", "hnsw", "ivf")
 _EXTENSIONS = {"faiss": "faiss", "ids": "ids", "metadata": "npz", "signatures": "sig.npz"}
 _SINGLE_THREAD_MAX_PLACES = 200_000
+_LOAD_ATTEMPTS = 20  # a load retries when a commit deleted a file between manifest and open
+# Bounds on manifest values that size allocations before any data file is read
+_MAX_SPEC_VALUE = 1 << 20
+_MAX_CONTEXT_CELLS = 1 << 16
+_MAX_STORED_POINTS = 1 << 20
 UNIT_NORM_TOLERANCE = 1e-3  # fp16 models give norms within ~1e-4; anything further is a bug
 _FAISS_HINT = needs("the place database", "faiss", packages=["faiss-cpu"])
 
@@ -130,9 +158,15 @@ class IndexSpec:
             raise ValueError(
                 f"index_type must be one of {list(INDEX_TYPES)}, got {self.index_type!r}"
             )
-        for name in ("hnsw_m", "hnsw_ef_construction", "hnsw_ef_search", "ivf_nlist"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("hnsw_m", "hnsw_ef_construction", "hnsw_ef_search", "ivf_nlist", "ivf_nprobe"):
+            value = getattr(self, name)
+            # FAISS takes C ints: 32.5 or True would fail (or truncate) inside SWIG
+            if not isinstance(value, numbers.Integral) or isinstance(value, (bool, np.bool_)):
+                raise ValueError(f"{name} must be an integer, got {value!r}")
+            value = int(value)
+            object.__setattr__(self, name, value)
+            if not 1 <= value <= _MAX_SPEC_VALUE:
+                raise ValueError(f"{name} must be in 1..{_MAX_SPEC_VALUE}, got {value}")
         if not 1 <= self.ivf_nprobe <= self.ivf_nlist:
             raise ValueError(
                 f"ivf_nprobe must be in 1..ivf_nlist ({self.ivf_nlist}), got {self.ivf_nprobe}"
@@ -249,6 +283,7 @@ class PlaceDatabase:
         self._signatures = SignatureStore(verification) if verification is not None else None
         self._lock = ReadWriteLock()
         self._save_lock = threading.Lock()
+        self._writer_lock: DatabaseLock | None = None
         self._generation = 0
         self.path: Path | None = None
 
@@ -617,32 +652,57 @@ class PlaceDatabase:
             | {"bytes_per_place": self._signatures.spec.bytes_per_place},
         }
 
-    def save(self, path: str | Path) -> Path:
+    def save(
+        self, path: str | Path, *, lock_timeout_s: float = DEFAULT_SAVE_LOCK_TIMEOUT_S
+    ) -> Path:
         """Write the database atomically (see module docstring); returns the manifest path.
 
+        Args:
+            path: ``index.faiss`` (or its manifest ``index.json``).
+            lock_timeout_s: how long to wait for another process's save to finish (not used
+                when this database holds the writer lock of ``path`` already).
+
         Raises:
+            ConcurrentWriteError: another writer holds the lock after ``lock_timeout_s``, or
+                saved a newer generation since this database was loaded from (or saved to)
+                ``path``; the database on disk is left as it is.
             IndexMismatchError: the manifest path holds a file that is not a pnpgap database
                 (for instance a model sidecar of the same stem), which is never overwritten.
-            OSError: the folder is not writable or the disk is full (the old database stays).
+            OSError: the folder is not writable or the disk is full (the old database stays,
+                and the files this save wrote are deleted).
         """
         manifest_path = manifest_path_for(path)
         folder, stem = manifest_path.parent, manifest_path.stem
         folder.mkdir(parents=True, exist_ok=True)
-        check_faiss_name_free(manifest_path.with_suffix(".faiss"), manifest_path)
         with self._save_lock:
-            with self._lock.read():  # only while copying to memory: the disk writes run unlocked
-                payloads = self._payloads()
-                summary = self.summary()
-            generation = self._next_generation(manifest_path)
-            extensions = {
-                "faiss": "faiss",
-                "ids": "ids",
-                "metadata": "npz",
-                "signatures": "sig.npz",
-            }
-            names = {key: f"{stem}.g{generation:06d}.{extensions[key]}" for key in payloads}
+            held = self._writer_lock
+            if held is not None and _same_file(held.manifest_path, manifest_path):
+                self._save_locked(manifest_path, folder, stem)
+            else:
+                lock = DatabaseLock(manifest_path)
+                lock.acquire(lock_timeout_s)
+                try:
+                    self._save_locked(manifest_path, folder, stem)
+                finally:
+                    lock.release()
+        return manifest_path
+
+    def _save_locked(self, manifest_path: Path, folder: Path, stem: str) -> None:
+        """The save itself, under the writer lock of ``manifest_path``."""
+        check_faiss_name_free(manifest_path.with_suffix(".faiss"), manifest_path)
+        on_disk = self._check_base(manifest_path)
+        with self._lock.read():  # only while copying to memory: the disk writes run unlocked
+            payloads = self._payloads()
+            summary = self.summary()
+        generation = self._next_generation(manifest_path, on_disk)
+        names = {key: f"{stem}.g{generation:06d}.{_EXTENSIONS[key]}" for key in payloads}
+        written: list[Path] = []
+        temp = folder / f".{manifest_path.name}.{os.getpid()}.tmp"
+        manifest_written = False
+        try:
             files: dict[str, dict[str, Any]] = {}
             for key, data in payloads.items():
+                written.append(folder / names[key])
                 write_durable(folder / names[key], data)
                 files[key] = {"name": names[key], "bytes": len(data), "sha256": sha256_of(data)}
             model_file = copy_model_beside(manifest_path, self.model_path, self.model_onnx_sha256)
@@ -656,18 +716,104 @@ class PlaceDatabase:
                 "files": files,
                 "model_file": model_file,
             }
-            temp = folder / f".{manifest_path.name}.{os.getpid()}.tmp"
+            written.append(temp)
             write_durable(temp, json.dumps(manifest, indent=2).encode() + b"\n")
+            manifest_written = True
             os.replace(temp, manifest_path)  # the commit point
+        except BaseException:
+            if manifest_written and not os.path.lexists(temp):
+                # Committed just before an interrupt (Ctrl-C) arrived: the files are the
+                # database now.
+                self._generation = generation
+                self.path = manifest_path.with_suffix(".faiss")
+                raise
+            # Nothing names these files yet: removing them keeps a full disk from filling up
+            # with every retry, and the previous generation stays as it was.
+            for leftover in written:
+                with suppress(OSError):
+                    os.remove(leftover)
+            raise
+        self._generation = generation
+        self.path = manifest_path.with_suffix(".faiss")
+        try:
             fsync_dir(folder)
-            self._generation = generation
-            self.path = manifest_path.with_suffix(".faiss")
             link_current_faiss(manifest_path.with_suffix(".faiss"), names["faiss"])
-            remove_other_generations(folder, stem, keep=set(names.values()))
+        except OSError as err:
+            # Committed; only the convenience link (and with it the clean-up, which would
+            # leave it dangling) waits for the next save.
+            logger.warning("%s: saved, but index.faiss was not re-pointed: %s", manifest_path, err)
+            return
+        remove_other_generations(folder, stem, keep=set(names.values()))
         logger.debug(
             "saved %d places to %s (generation %d)", summary["count"], manifest_path, generation
         )
-        return manifest_path
+
+    def _check_base(self, manifest_path: Path) -> int:
+        """The generation on disk (0: none), refusing one saved by another writer meanwhile."""
+        if not manifest_path.exists():
+            return 0
+        current = int(read_manifest(manifest_path)["generation"])
+        derived = self.path is not None and _same_file(manifest_path_for(self.path), manifest_path)
+        if derived and self._generation and current != self._generation:
+            raise ConcurrentWriteError(
+                f"{manifest_path}: generation {current} was saved by another writer after this "
+                f"copy was loaded or saved (generation {self._generation}); saving would drop "
+                "its places. Nothing was written: load the database again, add to it, then save"
+            )
+        return current
+
+    # ------------------------------------------------------------------ writer lock
+    def acquire_writer_lock(
+        self, path: str | Path | None = None, *, timeout_s: float = 0.0
+    ) -> None:
+        """Hold the writer lock of ``path`` (default: where this database was loaded/saved)
+        until :meth:`release_writer_lock` or :meth:`close`, so no other process saves there.
+
+        Raises:
+            ConcurrentWriteError: another writer holds it after ``timeout_s`` seconds.
+            ValueError: no path given and none known.
+        """
+        target = path if path is not None else self.path
+        if target is None:
+            raise ValueError("this database was never saved or loaded: give a path to lock")
+        manifest_path = manifest_path_for(target)
+        with self._save_lock:
+            held = self._writer_lock
+            if held is not None and _same_file(held.manifest_path, manifest_path):
+                return
+            lock = DatabaseLock(manifest_path)
+            manifest_path.parent.mkdir(parents=True, exist_ok=True)
+            lock.acquire(timeout_s)
+            if held is not None:
+                held.release()
+            self._writer_lock = lock
+
+    def release_writer_lock(self) -> None:
+        """Let other processes write the database again (a no-op when no lock is held)."""
+        with self._save_lock:
+            lock, self._writer_lock = self._writer_lock, None
+        if lock is not None:
+            lock.release()
+
+    @property
+    def holds_writer_lock(self) -> bool:
+        """Whether this database holds a writer lock (:meth:`acquire_writer_lock`)."""
+        return self._writer_lock is not None
+
+    def close(self) -> None:
+        """Release the writer lock; the database stays usable in memory."""
+        self.release_writer_lock()
+
+    def __enter__(self) -> PlaceDatabase:
+        return self
+
+    def __exit__(
+        self,
+        kind: type[BaseException] | None,
+        error: BaseException | None,
+        trace: TracebackType | None,
+    ) -> None:
+        self.close()
 
     def _payloads(self) -> dict[str, bytes]:
         count = self._columns.count
@@ -684,11 +830,9 @@ class PlaceDatabase:
             payloads["signatures"] = self._signatures.encode()
         return payloads
 
-    def _next_generation(self, manifest_path: Path) -> int:
+    def _next_generation(self, manifest_path: Path, on_disk: int) -> int:
         """One past every generation seen: ours, the manifest's and stray files of crashed saves."""
-        highest = self._generation
-        if manifest_path.exists():
-            highest = max(highest, int(read_manifest(manifest_path)["generation"]))
+        highest = max(self._generation, on_disk)
         pattern = generation_pattern(manifest_path.stem)
         for entry in manifest_path.parent.iterdir():
             found = pattern.match(entry.name)
@@ -703,6 +847,8 @@ class PlaceDatabase:
         *,
         expected_model_sha256: str | None = None,
         expected_dim: int | None = None,
+        lock: bool = False,
+        lock_timeout_s: float = 0.0,
     ) -> PlaceDatabase:
         """Load a saved database and check it against the model that will query it.
 
@@ -710,19 +856,74 @@ class PlaceDatabase:
             path: ``index.faiss`` (or its manifest ``index.json``).
             expected_model_sha256: the querying model's ONNX hash; must equal the stored one.
             expected_dim: the querying model's descriptor dimension.
+            lock: take the writer lock first and keep it (:meth:`acquire_writer_lock`) until
+                :meth:`close`, for a process that will add and save for a while; readers
+                never need it.
+            lock_timeout_s: with ``lock``, how long to wait for another writer.
 
         Raises:
             IndexMismatchError: no database there, a foreign/truncated/inconsistent file (the
                 message names it), or a different model hash or dimension.
+            ConcurrentWriteError: with ``lock``, another writer holds the lock.
         """
         manifest_path = manifest_path_for(path)
-        manifest = read_manifest(manifest_path)
+        writer_lock: DatabaseLock | None = None
+        if lock:
+            writer_lock = DatabaseLock(manifest_path)
+            writer_lock.acquire(lock_timeout_s)
+        try:
+            database = cls._load_unlocked(manifest_path, expected_model_sha256, expected_dim)
+        except BaseException:
+            if writer_lock is not None:
+                writer_lock.release()
+            raise
+        database._writer_lock = writer_lock
+        return database
+
+    @classmethod
+    def _load_unlocked(
+        cls,
+        manifest_path: Path,
+        expected_model_sha256: str | None,
+        expected_dim: int | None,
+    ) -> PlaceDatabase:
+        for attempt in range(_LOAD_ATTEMPTS):
+            manifest = read_manifest(manifest_path)
+            database = cls._from_manifest(manifest_path, manifest, expected_model_sha256)
+            if expected_dim is not None and database.descriptor_dim != expected_dim:
+                raise IndexMismatchError(
+                    f"{manifest_path}: database holds {database.descriptor_dim}-d descriptors, "
+                    f"the model makes {expected_dim}-d ones"
+                )
+            keys = ("faiss", "ids", "metadata") + (("signatures",) if database.verification else ())
+            try:
+                payloads = read_data_files(manifest_path, manifest["files"], keys)
+            except DataFileVanished as vanished:
+                # A writer may have committed a newer generation and deleted this one
+                # between our reading the manifest and opening its files: read it again.
+                if attempt + 1 < _LOAD_ATTEMPTS and _generation_moved(manifest_path, manifest):
+                    time.sleep(0.001 * attempt)
+                    continue
+                raise IndexMismatchError(
+                    f"{vanished.path}: missing; the manifest {manifest_path} names it (files "
+                    "moved or deleted?)"
+                ) from vanished
+            database._restore(manifest_path, manifest, payloads)
+            return database
+        raise AssertionError("unreachable: the last attempt returns or raises")
+
+    @classmethod
+    def _from_manifest(
+        cls, manifest_path: Path, manifest: dict[str, Any], expected_model_sha256: str | None
+    ) -> PlaceDatabase:
+        """An empty database with the manifest's settings, each checked first."""
         dim = int(manifest["descriptor_dim"])
-        if expected_dim is not None and dim != expected_dim:
-            raise IndexMismatchError(
-                f"{manifest_path}: database holds {dim}-d descriptors, the model makes "
-                f"{expected_dim}-d ones"
-            )
+        for key in ("model_onnx_sha256", "model_path"):
+            if manifest.get(key) is not None and not isinstance(manifest[key], str):
+                raise IndexMismatchError(
+                    f"{manifest_path}: manifest key {key!r} must be text, found "
+                    f"{type(manifest[key]).__name__}"
+                )
         stored_hash = manifest.get("model_onnx_sha256")
         if expected_model_sha256 is not None and stored_hash != expected_model_sha256:
             raise IndexMismatchError(
@@ -735,25 +936,14 @@ class PlaceDatabase:
             spec = IndexSpec.from_dict(dict(manifest["index_spec"]))
         except (TypeError, ValueError) as err:
             raise IndexMismatchError(f"{manifest_path}: invalid index_spec ({err})") from err
-        verification: VerificationSpec | None = None
-        if manifest.get("verification") is not None:
-            try:
-                verification = VerificationSpec.from_dict(dict(manifest["verification"]))
-            except (TypeError, ValueError) as err:
-                raise IndexMismatchError(
-                    f"{manifest_path}: invalid verification settings ({err})"
-                ) from err
-        database = cls(
+        verification = _verification_of(manifest_path, manifest.get("verification"))
+        return cls(
             dim,
             spec=spec,
             model_onnx_sha256=stored_hash,
             model_path=manifest.get("model_path"),
             verification=verification,
         )
-        keys = ("faiss", "ids", "metadata") + (("signatures",) if verification else ())
-        payloads = {key: read_data_file(manifest_path, manifest["files"], key) for key in keys}
-        database._restore(manifest_path, manifest, payloads)
-        return database
 
     def _restore(
         self, manifest_path: Path, manifest: dict[str, Any], payloads: dict[str, bytes]
@@ -762,9 +952,11 @@ class PlaceDatabase:
         count = int(manifest["count"])
         files = manifest["files"]
         faiss_path = manifest_path.parent / files["faiss"]["name"]
+        # Every length in the file is checked against its real bytes before FAISS allocates.
+        check_faiss_bytes(faiss_path, payloads["faiss"], self._dim, count)
         try:
             index = faiss.deserialize_index(np.frombuffer(payloads["faiss"], dtype=np.uint8))
-        except RuntimeError as err:
+        except (RuntimeError, MemoryError) as err:
             raise IndexMismatchError(f"{faiss_path}: not a readable FAISS index ({err})") from err
         if index.d != self._dim or index.metric_type != faiss.METRIC_INNER_PRODUCT:
             raise IndexMismatchError(
@@ -775,24 +967,94 @@ class PlaceDatabase:
             raise IndexMismatchError(
                 f"{faiss_path}: holds {index.ntotal} descriptors, the manifest says {count}"
             )
-        ids = parse_ids(manifest_path.parent / files["ids"]["name"], payloads["ids"], count)
+        ids = parse_ids(
+            manifest_path.parent / files["ids"]["name"],
+            payloads["ids"],
+            count,
+            int(manifest["format_version"]),
+        )
         poses, timestamps, segments = parse_metadata(
             manifest_path.parent / files["metadata"]["name"], payloads["metadata"], count
         )
+        signatures: SignatureStore | None = None
+        if self._signatures is not None:
+            signature_path = manifest_path.parent / files["signatures"]["name"]
+            spec = self._signatures.spec
+            cells = (count, spec.scan_context.num_rings, spec.scan_context.num_sectors)
+            check_npz(
+                signature_path,
+                payloads["signatures"],
+                {
+                    "contexts": ("u", cells),
+                    "present": ("b", (count,)),
+                    "offsets": ("i", (count + 1,)),
+                    "points": ("i", (None, 3)),
+                },
+            )
+            signatures = SignatureStore.decode(signature_path, payloads["signatures"], count, spec)
         self._index = index
         self._ids = ids
         self._rows = {scan_id: row for row, scan_id in enumerate(ids)}
         self._columns = MetadataColumns(max(count, 1024))
         self._columns.append(poses, timestamps, segments)
-        if self._signatures is not None:
-            self._signatures = SignatureStore.decode(
-                manifest_path.parent / files["signatures"]["name"],
-                payloads["signatures"],
-                count,
-                self._signatures.spec,
-            )
+        self._signatures = signatures
         self._generation = int(manifest["generation"])
         self.path = manifest_path.with_suffix(".faiss")
+
+
+def _same_file(first: Path, second: Path) -> bool:
+    """Whether two manifest paths name the same database (spelt differently or not)."""
+    return first == second or first.resolve() == second.resolve()
+
+
+def _generation_moved(manifest_path: Path, manifest: dict[str, Any]) -> bool:
+    """Whether the manifest on disk now names another generation than ``manifest``."""
+    try:
+        return bool(read_manifest(manifest_path)["generation"] != manifest["generation"])
+    except IndexMismatchError:
+        return False
+
+
+def _verification_of(manifest_path: Path, values: Any) -> VerificationSpec | None:
+    """The manifest's stage-2 settings, with the types and sizes checked (they size buffers)."""
+    if values is None:
+        return None
+    problem = _verification_problem(values)
+    if problem is None:
+        try:
+            spec = VerificationSpec.from_dict(dict(values))
+        except (TypeError, ValueError) as err:
+            problem = str(err)
+        else:
+            cells = spec.scan_context.num_rings * spec.scan_context.num_sectors
+            if cells > _MAX_CONTEXT_CELLS or spec.stored_points > _MAX_STORED_POINTS:
+                problem = (
+                    f"{cells} Scan Context cells and {spec.stored_points} stored points per "
+                    f"place; at most {_MAX_CONTEXT_CELLS} and {_MAX_STORED_POINTS}"
+                )
+            else:
+                return spec
+    raise IndexMismatchError(f"{manifest_path}: invalid verification settings ({problem})")
+
+
+def _verification_problem(values: Any) -> str | None:
+    if not isinstance(values, dict):
+        return f"expected an object, found {type(values).__name__}"
+    checks: list[tuple[str, Any, str]] = [
+        ("stored_points", values.get("stored_points", 0), "int"),
+        ("voxel_m", values.get("voxel_m", 0.5), "float"),
+    ]
+    context = values.get("scan_context", {})
+    if not isinstance(context, dict):
+        return f"scan_context must be an object, found {type(context).__name__}"
+    for item in fields(ScanContextConfig):
+        if item.name in context:
+            checks.append((f"scan_context.{item.name}", context[item.name], str(item.type)))
+    for name, value, kind in checks:
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not number or (kind == "int" and not isinstance(value, int)):
+            return f"{name} must be {'an integer' if kind == 'int' else 'a number'}, got {value!r}"
+    return None
 
 
 def map_model_file(path: str | Path) -> Path | None:

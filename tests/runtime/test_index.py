@@ -133,6 +133,7 @@ def test_save_replaces_generations_and_keeps_one(tmp_path: Path) -> None:
     assert manifest == tmp_path / "map" / "index.json"
     names = sorted(p.name for p in manifest.parent.iterdir())
     assert names == [
+        ".index.lock",  # the writer lock stays (deleting a lock file races its next user)
         "index.faiss",
         "index.g000002.faiss",
         "index.g000002.ids",
@@ -147,7 +148,10 @@ def test_save_replaces_generations_and_keeps_one(tmp_path: Path) -> None:
     facts = json.loads(manifest.read_text())
     assert facts["count"] == 11 and facts["descriptor_dim"] == DIM
     assert facts["model_onnx_sha256"] == HASH_A and facts["index_type"] == "flat"
-    ids = (manifest.parent / "index.g000002.ids").read_text().splitlines()
+    ids = [
+        json.loads(line)
+        for line in (manifest.parent / "index.g000002.ids").read_text().split("\n")[:-1]
+    ]
     assert ids[:2] == ["scan000", "scan001"] and ids[-1] == "10"
     loaded = PlaceDatabase.load(manifest)  # the manifest path works as well as index.faiss
     assert len(loaded) == 11 and loaded.generation == 2 and loaded.scan_ids == database.scan_ids
@@ -306,7 +310,7 @@ def test_a_crash_at_any_point_of_save_leaves_a_loadable_database(
     assert loaded.search(unit_rows(20)[4], k=1)[0].row == 4
     # the next save cleans up whatever the crash left behind
     loaded.save(path)
-    left = sorted(p.name for p in tmp_path.iterdir() if p.name != "index.json")
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name not in ("index.json", ".index.lock"))
     assert len(left) == 4 and "index.faiss" in left, left
     import faiss
 
