@@ -1,25 +1,31 @@
 """Build (or extend) a place database from scan files and bags: ``pnpgap index build``.
 
 Resumable by design: scans whose id is already in the database are skipped without being
-read, and the database is saved (atomically) every ``save_every`` new scans and when an error
-stops the job, so rerunning the same command with ``append=True`` continues where it stopped.
+read, and the database is saved (atomically) every ``save_every`` new scans and when an error,
+Ctrl-C or SIGTERM stops the job, so rerunning the same command with ``append=True`` continues
+where it stopped. With ``skip_bad`` a scan that fails in any way (unreadable, malformed, empty,
+a non-finite descriptor) is logged and left out, and costs nothing else.
 """
 
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
 
 import numpy as np
 import numpy.typing as npt
 
-from .errors import DatasetError, IndexMismatchError, ScanFormatError
-from .index import IndexSpec, manifest_path_for
-from .io.sources import count_scans, expand_sources, iter_scans
-from .poses import read_positions
+from .errors import DatasetError, IndexMismatchError, PnpgapError, ScanFormatError
+from .index import IndexSpec, PlaceDatabase, manifest_path_for
+from .io.sources import ScanItem, count_scans, expand_sources, iter_scans
+from .poses import Poses, read_poses
 from .preprocess import preprocess_scan
 from .progress import track
 from .recognizer import PlaceRecognizer
@@ -39,7 +45,7 @@ class BuildSummary:
         total: scans in the sources.
         added: scans described and added now.
         skipped_existing: scans already in the database (resumed/appended runs).
-        skipped_bad: unreadable or empty scans skipped (only with ``skip_bad``).
+        skipped_bad: scans that failed and were skipped (only with ``skip_bad``).
         count: places in the database afterwards.
         seconds: wall time of the build.
     """
@@ -87,7 +93,10 @@ def build_database(
         db_path: the database (``index.faiss``; its manifest is ``index.json``).
         model: the ONNX model; default the one the database remembers (when appending) or
             the shipped default model.
-        poses: ``positions.txt`` with one "x y z" line per scan of ``sources``, in order.
+        poses: a pose file (see :func:`pnpgap_infer.poses.read_poses`): one "x y z" or KITTI
+            3x4 line per scan of ``sources``, in order, or a TUM trajectory (``t x y z qx qy
+            qz qw``) interpolated at each scan's timestamp (bags; files without a timestamp
+            then need one TUM line each, in order). The database stores the positions.
         format: reader name overriding file extensions (``bin``, ``npy``, ``pcd``, ``ply``).
         topic: the bags' PointCloud2 topic (default: the only one).
         index_spec: FAISS index of a new database (default exact flat).
@@ -95,7 +104,8 @@ def build_database(
         append: add to an existing database (and skip scan ids it already has).
         save_every: save after this many new scans.
         batch_size: scans per model call.
-        skip_bad: log and skip unreadable/empty scans instead of stopping.
+        skip_bad: log and skip any scan that fails (unreadable, malformed, empty, a
+            non-finite descriptor) instead of stopping.
         show_progress: draw a progress bar on stderr.
         providers, threads: onnxruntime settings.
 
@@ -104,8 +114,10 @@ def build_database(
 
     Raises:
         FileExistsError: the database exists and ``append`` is False.
-        DatasetError: the poses file does not have one line per scan.
+        DatasetError: the poses file does not have one line per scan, or another layout.
         ScanFormatError, EmptyScanError: a bad scan (unless ``skip_bad``); progress is saved.
+        KeyboardInterrupt: Ctrl-C, or SIGTERM when no other handler was installed for it;
+            progress is saved first.
         IndexMismatchError, ModelFileError: database/model problems.
     """
     if save_every < 1 or batch_size < 1:
@@ -115,69 +127,93 @@ def build_database(
     paths = expand_sources(sources, format=format)  # bad arguments fail before any model loads
     recognizer = _open(db_path, model, index_spec, verification, append, providers, threads)
     total = count_scans(paths, topic=topic)
-    positions = _positions(poses, total)
+    trajectory = _read_trajectory(poses, total)
     database = recognizer.database
     pending = _Pending([], [], [], [], [])
     added = skipped_existing = skipped_bad = unsaved = 0
 
     def flush() -> None:
-        nonlocal added, unsaved
+        nonlocal added, skipped_bad, unsaved
         if not pending.ids:
             return
-        recognizer.add_descriptors(
-            recognizer.model.embed(np.stack(pending.scans)),
-            poses=np.stack(pending.poses),
-            timestamps=np.asarray(pending.times, dtype=np.float64),
-            scan_ids=list(pending.ids),
-            signatures=list(pending.signatures) if recognizer.verifies else None,
-        )
-        added += len(pending.ids)
-        unsaved += len(pending.ids)
+        descriptors = recognizer.model.embed(np.stack(pending.scans))
+        # Huge finite coordinates (random bytes read as float32 reach 1e38) overflow inside the
+        # model; such a scan is an error of its own and must not cost the rest of the batch.
+        finite = np.isfinite(descriptors).all(axis=1)
+        bad = [pending.ids[i] for i in np.flatnonzero(~finite)]
+        keep = np.flatnonzero(finite)
+        if len(keep):
+            recognizer.add_descriptors(
+                descriptors[keep],
+                poses=np.stack([pending.poses[i] for i in keep]),
+                timestamps=np.asarray([pending.times[i] for i in keep], dtype=np.float64),
+                scan_ids=[pending.ids[i] for i in keep],
+                signatures=[pending.signatures[i] for i in keep] if recognizer.verifies else None,
+            )
+        added += len(keep)
+        unsaved += len(keep)
         pending.scans.clear()
         pending.signatures.clear()
         pending.ids.clear()
         pending.poses.clear()
         pending.times.clear()
+        for scan_id in bad:
+            error = ScanFormatError(
+                f"{scan_id}: the model gave a non-finite descriptor (coordinates too large or "
+                "garbage data?); expected a scan in metres"
+            )
+            if not skip_bad:
+                raise error
+            logger.warning("skipping %s", error)
+            skipped_bad += 1
         if unsaved >= save_every:
             recognizer.save(db_path)
             unsaved = 0
 
     config = recognizer.model.preprocess
     items = iter_scans(paths, format=format, topic=topic)
-    try:
-        for number, item in enumerate(
-            track(items, description="indexing", total=total, show_progress=show_progress)
-        ):
-            if item.scan_id in database or item.scan_id in pending.ids:
-                skipped_existing += 1
-                continue
-            try:
-                # Preprocess now, so a bad scan is caught (or skipped) on its own, not mid-batch.
-                points = item.load()
-                network_input = preprocess_scan(points, config, source=item.scan_id)
-                signature = recognizer.signature(points, source=item.scan_id)
-            except ScanFormatError as err:  # EmptyScanError included
-                if not skip_bad:
-                    raise
-                logger.warning("skipping %s: %s", item.scan_id, err)
-                skipped_bad += 1
-                continue
-            pending.scans.append(network_input)
-            pending.signatures.append(signature)
-            pending.ids.append(item.scan_id)
-            pending.poses.append(positions[number] if positions is not None else np.full(3, np.nan))
-            pending.times.append(np.nan if item.timestamp is None else item.timestamp)
-            if len(pending.ids) >= batch_size:
-                flush()
-    finally:
-        # Keep what was done, also when a bad scan or Ctrl-C stops the job: rerunning with
-        # append=True resumes from here.
+    with _sigterm_as_interrupt() as stop:
         try:
-            flush()
+            for number, item in enumerate(
+                track(items, description="indexing", total=total, show_progress=show_progress)
+            ):
+                if stop.is_set():
+                    raise KeyboardInterrupt("SIGTERM")
+                if _known(item, database, pending.ids):
+                    skipped_existing += 1
+                    continue
+                try:
+                    pose = _pose(trajectory, number, item)
+                    # Preprocess now, so a bad scan is caught (or skipped) on its own.
+                    points = item.load()
+                    network_input = preprocess_scan(points, config, source=item.scan_id)
+                    signature = recognizer.signature(points, source=item.scan_id)
+                except (ImportError, MemoryError):
+                    raise  # a missing extra or an exhausted host is not one scan's fault
+                except Exception as err:  # every other failure belongs to this one scan
+                    if not skip_bad or isinstance(err, DatasetError):
+                        raise
+                    logger.warning("skipping %s: %s", item.scan_id, _describe(err))
+                    skipped_bad += 1
+                    continue
+                pending.scans.append(network_input)
+                pending.signatures.append(signature)
+                pending.ids.append(item.scan_id)
+                pending.poses.append(pose)
+                pending.times.append(np.nan if item.timestamp is None else item.timestamp)
+                if len(pending.ids) >= batch_size:
+                    flush()
+            if stop.is_set():
+                raise KeyboardInterrupt("SIGTERM")
         finally:
-            if unsaved:
-                recognizer.save(db_path)
-                unsaved = 0
+            # Keep what was done, also when a bad scan, Ctrl-C or SIGTERM stops the job:
+            # rerunning with append=True resumes from here.
+            try:
+                flush()
+            finally:
+                if unsaved:
+                    recognizer.save(db_path)
+                    unsaved = 0
     if not manifest_path_for(db_path).exists():
         recognizer.save(db_path)
     summary = BuildSummary(
@@ -191,6 +227,45 @@ def build_database(
     )
     logger.info("indexed %d new scans into %s (%d places)", added, db_path, summary.count)
     return summary
+
+
+def _known(item: ScanItem, database: PlaceDatabase, pending_ids: list[str]) -> bool:
+    """Whether the scan is in the database already, under its id or an id of older versions."""
+    if item.scan_id in pending_ids:
+        return True
+    return any(scan_id in database for scan_id in (item.scan_id, *item.aliases))
+
+
+def _describe(err: Exception) -> str:
+    return str(err) if isinstance(err, PnpgapError) else f"{type(err).__name__}: {err}"
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[threading.Event]:
+    """Turn SIGTERM (how service managers stop robots) into a stop at the next scan.
+
+    The handler only sets a flag, so a save or a model call in progress finishes; the build
+    then raises KeyboardInterrupt, exactly as Ctrl-C does, after saving. A host application's
+    own SIGTERM handler is left alone, as is any thread but the main one (signals need it).
+    """
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous is not signal.SIG_DFL:
+        yield stop
+        return
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        logger.warning("SIGTERM: saving progress and stopping after the current scan")
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _open(
@@ -226,13 +301,37 @@ def _open(
     return recognizer
 
 
-def _positions(poses: str | Path | None, total: int) -> npt.NDArray[np.float64] | None:
+def _read_trajectory(poses: str | Path | None, total: int) -> Poses | None:
     if poses is None:
         return None
-    positions = read_positions(poses)
-    if len(positions) != total:
+    trajectory = read_poses(poses)
+    if trajectory.format != "tum" and len(trajectory) != total:
         raise DatasetError(
-            f"{poses}: {len(positions)} positions, but the sources hold {total} scans; "
-            "expected one 'x y z' line per scan, in order"
+            f"{poses}: {len(trajectory)} positions, but the sources hold {total} scans; "
+            f"expected one {_LINE[trajectory.format]} line per scan, in order"
         )
-    return positions
+    return trajectory
+
+
+_LINE = {"xyz": "'x y z'", "kitti": "KITTI 3x4", "tum": "TUM"}
+
+
+def _pose(trajectory: Poses | None, number: int, item: ScanItem) -> npt.NDArray[np.float64]:
+    """The stored (3,) position of the ``number``-th scan; NaN where unknown."""
+    if trajectory is None:
+        return np.full(3, np.nan)
+    if trajectory.format == "tum" and item.timestamp is not None:
+        positions, _ = trajectory.at_times([item.timestamp])
+        if not np.isfinite(positions).all():
+            logger.warning(
+                "%s: time %.6f s is outside the TUM trajectory; its pose is stored as unknown",
+                item.scan_id,
+                item.timestamp,
+            )
+        return np.asarray(positions[0], dtype=np.float64)
+    if number >= len(trajectory):
+        raise DatasetError(
+            f"{item.scan_id}: scan {number} has no timestamp and the TUM trajectory only "
+            f"{len(trajectory)} lines; scans without timestamps need one TUM line each"
+        )
+    return np.asarray(trajectory.positions[number], dtype=np.float64)

@@ -1,11 +1,15 @@
-"""Robot positions for a map: one "x y z" line per scan, the HORTO-3DLM ``positions.txt`` format.
+"""Robot poses for a map: HORTO-3DLM ``positions.txt``, KITTI 3x4 and TUM trajectories.
 
-The runtime reads them when it builds a database with ``--poses``; the dataset loaders use the
-same reader, so a map and its training data cannot disagree on the format.
+:func:`read_positions` is the HORTO-3DLM ``positions.txt`` reader the dataset loaders share.
+:func:`read_poses` is what ``pnpgap index build --poses`` reads: it tells the three layouts
+apart by their column count (3, 12 or 8), keeps the orientation when the file has one, and
+refuses any other layout instead of reading the wrong columns as positions.
 """
 
 from __future__ import annotations
 
+import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +17,12 @@ import numpy.typing as npt
 
 from .errors import DatasetError
 
-__all__ = ["read_positions", "read_text_lines"]
+__all__ = ["POSE_FORMATS", "Poses", "read_poses", "read_positions", "read_text_lines"]
+
+logger = logging.getLogger(__name__)
+
+#: Column count of each pose file layout ``read_poses`` accepts.
+POSE_FORMATS = {3: "xyz", 12: "kitti", 8: "tum"}
 
 
 def read_text_lines(path: Path, what: str) -> list[str]:
@@ -55,3 +64,211 @@ def read_positions(path: str | Path) -> npt.NDArray[np.float64]:
         bad = int(np.flatnonzero(~np.isfinite(positions).all(axis=1))[0])
         raise DatasetError(f"{path}: position {bad} is not finite: {positions[bad].tolist()}")
     return positions
+
+
+@dataclass(frozen=True)
+class Poses:
+    """A trajectory read by :func:`read_poses`.
+
+    Attributes:
+        format: ``"xyz"`` (one "x y z" line per scan), ``"kitti"`` (3x4 row-major ``[R | t]``
+            per scan) or ``"tum"`` (``t x y z qx qy qz qw``, matched to scans by timestamp).
+        positions: (N, 3) float64 metres.
+        rotations: (N, 3, 3) float64 rotation matrices (orientation), ``None`` for ``"xyz"``.
+        timestamps: (N,) float64 seconds, increasing, for ``"tum"``; ``None`` otherwise.
+    """
+
+    format: str
+    positions: npt.NDArray[np.float64]
+    rotations: npt.NDArray[np.float64] | None = None
+    timestamps: npt.NDArray[np.float64] | None = None
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    def matrices(self) -> npt.NDArray[np.float64]:
+        """(N, 4, 4) SE(3) poses (identity rotation where the file has no orientation)."""
+        out = np.tile(np.eye(4), (len(self), 1, 1))
+        out[:, :3, 3] = self.positions
+        if self.rotations is not None:
+            out[:, :3, :3] = self.rotations
+        return out
+
+    def at_times(
+        self, times_s: npt.ArrayLike
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Poses at ``times_s`` (TUM only): positions interpolated linearly, rotations by slerp.
+
+        Returns:
+            positions (M, 3) and rotations (M, 3, 3); rows outside the trajectory's time span
+            (or with a NaN time) are NaN, as the database's "unknown pose".
+
+        Raises:
+            DatasetError: the trajectory has no timestamps (not a TUM file).
+        """
+        if self.timestamps is None or self.rotations is None:
+            raise DatasetError(f"{self.format} poses have no timestamps to interpolate at")
+        times = np.asarray(times_s, dtype=np.float64).reshape(-1)
+        stamps = self.timestamps
+        positions = np.full((len(times), 3), np.nan)
+        rotations = np.full((len(times), 3, 3), np.nan)
+        inside = np.isfinite(times) & (times >= stamps[0]) & (times <= stamps[-1])
+        if not inside.any():
+            return positions, rotations
+        t = times[inside]
+        upper = np.clip(np.searchsorted(stamps, t, side="right"), 1, len(stamps) - 1)
+        lower = upper - 1
+        span = stamps[upper] - stamps[lower]
+        weight = np.where(span > 0, (t - stamps[lower]) / np.where(span > 0, span, 1.0), 0.0)
+        positions[inside] = self.positions[lower] + weight[:, None] * (
+            self.positions[upper] - self.positions[lower]
+        )
+        quats = _slerp(
+            _quaternions(self.rotations[lower]), _quaternions(self.rotations[upper]), weight
+        )
+        rotations[inside] = _rotation_matrices(quats)
+        return positions, rotations
+
+
+def read_poses(path: str | Path) -> Poses:
+    """Read a pose file for a map: "x y z", KITTI 3x4 or TUM, told apart by the column count.
+
+    Blank lines and ``#`` comment lines are skipped; commas count as spaces. Every line must
+    have the same number of columns: 3 (``x y z``), 12 (KITTI: ``r11 r12 r13 tx r21 r22 r23 ty
+    r31 r32 r33 tz``) or 8 (TUM: ``t x y z qx qy qz qw``, times increasing).
+
+    Returns:
+        A :class:`Poses`.
+
+    Raises:
+        DatasetError: missing file, non-numbers, another column count (the line is named), a
+            non-finite value, a KITTI rotation that is not a rotation, a TUM quaternion of zero
+            norm or TUM times that do not increase.
+    """
+    path = Path(path)
+    rows: list[list[float]] = []
+    width = 0
+    expected = "3 (x y z), 12 (KITTI 3x4 [R | t]) or 8 (TUM t x y z qx qy qz qw) columns"
+    for number, line in enumerate(read_text_lines(path, f"poses with {expected}"), start=1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        fields = text.replace(",", " ").split()
+        try:
+            values = [float(v) for v in fields]
+        except ValueError as err:
+            raise DatasetError(
+                f"{path}, line {number}: expected numbers, found {text[:60]!r}"
+            ) from err
+        if len(values) not in POSE_FORMATS:
+            raise DatasetError(f"{path}, line {number}: expected {expected}, found {len(values)}")
+        if width and len(values) != width:
+            raise DatasetError(
+                f"{path}, line {number}: {len(values)} columns, but the lines before have "
+                f"{width} ({POSE_FORMATS[width]}); every line needs the same layout"
+            )
+        width = len(values)
+        rows.append(values)
+    table = np.asarray(rows, dtype=np.float64).reshape(-1, width or 3)
+    if not np.isfinite(table).all():
+        bad = int(np.flatnonzero(~np.isfinite(table).all(axis=1))[0])
+        raise DatasetError(f"{path}: pose {bad} is not finite: {table[bad].tolist()}")
+    kind = POSE_FORMATS[width or 3]
+    if kind == "xyz":
+        return Poses("xyz", table)
+    if kind == "kitti":
+        matrices = table.reshape(-1, 3, 4)
+        rotations = matrices[:, :, :3]
+        _check_rotations(path, rotations)
+        return Poses("kitti", np.ascontiguousarray(matrices[:, :, 3]), rotations.copy())
+    stamps = table[:, 0]
+    if len(stamps) > 1 and not (np.diff(stamps) > 0).all():
+        bad = int(np.flatnonzero(np.diff(stamps) <= 0)[0]) + 1
+        raise DatasetError(
+            f"{path}: TUM pose {bad} has time {stamps[bad]} after {stamps[bad - 1]}; "
+            "times must increase"
+        )
+    norms = np.linalg.norm(table[:, 4:8], axis=1)
+    if (norms < 1e-9).any():
+        bad = int(np.flatnonzero(norms < 1e-9)[0])
+        raise DatasetError(f"{path}: TUM pose {bad} has a zero quaternion (qx qy qz qw)")
+    quats = table[:, [7, 4, 5, 6]] / norms[:, None]  # (w, x, y, z)
+    return Poses("tum", table[:, 1:4].copy(), _rotation_matrices(quats), stamps.copy())
+
+
+def _check_rotations(path: Path, rotations: npt.NDArray[np.float64]) -> None:
+    # KITTI files are written with 6-9 significant digits; 1e-3 separates those from non-rotations.
+    error = np.abs(rotations @ rotations.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(rotations)
+    bad = np.flatnonzero((error > 1e-3) | (np.abs(det - 1.0) > 1e-3))
+    if len(bad):
+        raise DatasetError(
+            f"{path}: KITTI pose {int(bad[0])} has a 3x3 part that is not a rotation "
+            f"(|R R^T - I| = {error[bad[0]]:.3g}, det {det[bad[0]]:.3g}); expected 12 columns "
+            "r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz"
+        )
+
+
+def _rotation_matrices(quats: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """(M, 4) unit quaternions (w, x, y, z) -> (M, 3, 3) rotation matrices."""
+    w, x, y, z = quats.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=1,
+    )
+
+
+def _quaternions(rotations: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """(M, 3, 3) rotation matrices -> (M, 4) unit quaternions (w, x, y, z), w >= 0."""
+    m = rotations
+    trace = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    # Each row uses the largest of the four candidates, which stays well conditioned.
+    candidates = np.stack(
+        [
+            1 + trace,
+            1 + 2 * m[:, 0, 0] - trace,
+            1 + 2 * m[:, 1, 1] - trace,
+            1 + 2 * m[:, 2, 2] - trace,
+        ],
+        axis=1,
+    )
+    choice = np.argmax(candidates, axis=1)
+    q = np.empty((len(m), 4))
+    s = 2.0 * np.sqrt(np.maximum(candidates[np.arange(len(m)), choice], 1e-12))
+    for row, (case, scale) in enumerate(zip(choice, s, strict=True)):
+        r = m[row]
+        if case == 0:
+            q[row] = [scale / 4, (r[2, 1] - r[1, 2]) / scale, (r[0, 2] - r[2, 0]) / scale,
+                      (r[1, 0] - r[0, 1]) / scale]  # fmt: skip
+        elif case == 1:
+            q[row] = [(r[2, 1] - r[1, 2]) / scale, scale / 4, (r[0, 1] + r[1, 0]) / scale,
+                      (r[0, 2] + r[2, 0]) / scale]  # fmt: skip
+        elif case == 2:
+            q[row] = [(r[0, 2] - r[2, 0]) / scale, (r[0, 1] + r[1, 0]) / scale, scale / 4,
+                      (r[1, 2] + r[2, 1]) / scale]  # fmt: skip
+        else:
+            q[row] = [(r[1, 0] - r[0, 1]) / scale, (r[0, 2] + r[2, 0]) / scale,
+                      (r[1, 2] + r[2, 1]) / scale, scale / 4]  # fmt: skip
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return np.where(q[:, :1] < 0, -q, q)
+
+
+def _slerp(
+    q0: npt.NDArray[np.float64], q1: npt.NDArray[np.float64], weight: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """Spherical interpolation of (M, 4) unit quaternions by (M,) weights in [0, 1]."""
+    dot = np.sum(q0 * q1, axis=1)
+    q1 = np.where(dot[:, None] < 0, -q1, q1)  # the shorter arc
+    dot = np.abs(dot)
+    angle = np.arccos(np.clip(dot, -1.0, 1.0))
+    small = angle < 1e-6
+    sin = np.where(small, 1.0, np.sin(angle))
+    a = np.where(small, 1 - weight, np.sin((1 - weight) * angle) / sin)
+    b = np.where(small, weight, np.sin(weight * angle) / sin)
+    out: npt.NDArray[np.float64] = a[:, None] * q0 + b[:, None] * q1
+    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    return out

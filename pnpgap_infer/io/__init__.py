@@ -17,17 +17,30 @@ from .kitti_bin import read_kitti_bin
 from .npy import read_npy
 from .pcd import read_pcd
 from .ply import read_ply
-from .rosbag import BAG_SUFFIXES, BagInfo, decode_pointcloud2, inspect_bag, is_bag, iter_bag_scans
+from .rosbag import (
+    BAG_SUFFIXES,
+    BagInfo,
+    BagMessage,
+    decode_pointcloud2,
+    inspect_bag,
+    is_bag,
+    iter_bag_messages,
+    iter_bag_scans,
+    pointcloud_topics,
+)
 
 __all__ = [
     "BAG_SUFFIXES",
     "READERS",
     "BagInfo",
+    "BagMessage",
     "ScanReader",
     "decode_pointcloud2",
     "inspect_bag",
     "is_bag",
+    "iter_bag_messages",
     "iter_bag_scans",
+    "pointcloud_topics",
     "read_kitti_bin",
     "read_npy",
     "read_pcd",

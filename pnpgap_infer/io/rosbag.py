@@ -8,6 +8,7 @@ contract's preprocessing removes them.
 from __future__ import annotations
 
 import logging
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,10 +24,13 @@ __all__ = [
     "BAG_SUFFIXES",
     "POINTCLOUD2",
     "BagInfo",
+    "BagMessage",
     "decode_pointcloud2",
     "inspect_bag",
     "is_bag",
+    "iter_bag_messages",
     "iter_bag_scans",
+    "pointcloud_topics",
 ]
 
 logger = logging.getLogger(__name__)
@@ -45,6 +49,26 @@ class BagInfo:
     path: Path
     topic: str
     count: int
+
+
+@dataclass(frozen=True)
+class BagMessage:
+    """One PointCloud2 message of a bag: its points, or why it could not be decoded.
+
+    Attributes:
+        topic: the message's topic.
+        index: its position among the topic's messages (0-based, in bag order).
+        stamp_ns: header stamp in nanoseconds (the bag's receive time when the header has none
+            or cannot be read).
+        points: (N, 3) or (N, 4) float32 x, y, z[, intensity]; ``None`` when ``error`` is set.
+        error: the message's decoding error, kept so one bad message does not end the bag.
+    """
+
+    topic: str
+    index: int
+    stamp_ns: int
+    points: npt.NDArray[np.float32] | None
+    error: ScanFormatError | None = None
 
 
 def is_bag(path: str | Path) -> bool:
@@ -69,15 +93,35 @@ def _open_reader(path: Path) -> Any:
 
 def _bag_errors() -> tuple[type[BaseException], ...]:
     from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Ros1ReaderError
+    from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 
-    return (AnyReaderError, ValueError, KeyError, OSError)
+    return (
+        AnyReaderError, Ros1ReaderError, Ros2ReaderError, ValueError, KeyError, IndexError,
+        TypeError, OSError, struct.error,
+    )  # fmt: skip
 
 
-def _choose_topic(reader: Any, path: Path, topic: str | None) -> list[Any]:
+def _message_errors() -> tuple[type[BaseException], ...]:
+    """What deserialising and decoding one corrupt message raises (rosbags and numpy)."""
+    from rosbags.serde import SerdeError
+
+    return (
+        SerdeError, ValueError, KeyError, IndexError, TypeError, AttributeError, OverflowError,
+        struct.error,
+    )  # fmt: skip
+
+
+def _clouds(reader: Any) -> dict[str, list[Any]]:
     clouds: dict[str, list[Any]] = {}
     for connection in reader.connections:
         if connection.msgtype == POINTCLOUD2:
             clouds.setdefault(connection.topic, []).append(connection)
+    return clouds
+
+
+def _choose_topic(reader: Any, path: Path, topic: str | None) -> list[Any]:
+    clouds = _clouds(reader)
     if topic is not None:
         if topic not in clouds:
             raise ScanFormatError(
@@ -116,6 +160,63 @@ def inspect_bag(path: str | Path, topic: str | None = None) -> BagInfo:
         raise ScanFormatError(f"{path}: cannot read bag ({type(err).__name__}: {err})") from err
 
 
+def pointcloud_topics(path: str | Path) -> dict[str, int]:
+    """Every PointCloud2 topic of a bag with its message count, sorted by topic.
+
+    Raises:
+        ImportError: ``rosbags`` is not installed.
+        ScanFormatError: unreadable bag.
+    """
+    path = Path(path)
+    reader = _open_reader(path)
+    try:
+        with reader:
+            clouds = _clouds(reader)
+            return {name: sum(int(c.msgcount) for c in clouds[name]) for name in sorted(clouds)}
+    except _bag_errors() as err:
+        raise ScanFormatError(f"{path}: cannot read bag ({type(err).__name__}: {err})") from err
+
+
+def iter_bag_messages(path: str | Path, topic: str | None = None) -> Iterator[BagMessage]:
+    """Yield every PointCloud2 message of one topic, in bag order, each decoded on its own.
+
+    A message that cannot be deserialised or decoded is yielded with its ``error`` set, and the
+    messages after it still come; only a bag whose storage itself fails stops the iteration.
+
+    Raises:
+        ImportError: ``rosbags`` is not installed.
+        ScanFormatError: unreadable bag or topic problems (the message lists the topics).
+    """
+    path = Path(path)
+    reader = _open_reader(path)
+    message_errors = _message_errors()
+    try:
+        with reader:
+            connections = _choose_topic(reader, path, topic)
+            for index, (connection, bag_ns, raw) in enumerate(reader.messages(connections)):
+                source = f"{path}:{connection.topic}[{index}]"
+                stamp_ns = int(bag_ns)
+                try:
+                    msg = reader.deserialize(raw, connection.msgtype)
+                    stamp = msg.header.stamp
+                    stamp_ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec) or stamp_ns
+                    points = decode_pointcloud2(msg, source=source)
+                except ScanFormatError as err:
+                    yield BagMessage(connection.topic, index, stamp_ns, None, err)
+                    continue
+                except message_errors as err:
+                    error = ScanFormatError(
+                        f"{source}: cannot decode the PointCloud2 message "
+                        f"({type(err).__name__}: {str(err)[:200]})"
+                    )
+                    error.__cause__ = err
+                    yield BagMessage(connection.topic, index, stamp_ns, None, error)
+                    continue
+                yield BagMessage(connection.topic, index, stamp_ns, points)
+    except _bag_errors() as err:
+        raise ScanFormatError(f"{path}: cannot read bag ({type(err).__name__}: {err})") from err
+
+
 def iter_bag_scans(
     path: str | Path, topic: str | None = None
 ) -> Iterator[tuple[int, npt.NDArray[np.float32]]]:
@@ -133,19 +234,10 @@ def iter_bag_scans(
         ImportError: ``rosbags`` is not installed.
         ScanFormatError: unreadable bag, topic problems, or a malformed PointCloud2.
     """
-    path = Path(path)
-    reader = _open_reader(path)
-    try:
-        with reader:
-            connections = _choose_topic(reader, path, topic)
-            for index, (connection, bag_ns, raw) in enumerate(reader.messages(connections)):
-                msg = reader.deserialize(raw, connection.msgtype)
-                stamp = msg.header.stamp
-                stamp_ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-                source = f"{path}:{connection.topic}[{index}]"
-                yield (stamp_ns or int(bag_ns)), decode_pointcloud2(msg, source=source)
-    except _bag_errors() as err:
-        raise ScanFormatError(f"{path}: cannot read bag ({type(err).__name__}: {err})") from err
+    for message in iter_bag_messages(path, topic):
+        if message.points is None:
+            raise message.error or ScanFormatError(f"{path}: message {message.index} is empty")
+        yield message.stamp_ns, message.points
 
 
 def decode_pointcloud2(msg: Any, *, source: str = "PointCloud2") -> npt.NDArray[np.float32]:

@@ -1,8 +1,11 @@
 """Turn command-line scan arguments (files, folders, globs, bags) into an ordered scan stream.
 
-Scan ids are stable across runs of the same command, which is what makes ``pnpgap index build
---append`` resumable: a file's id is its path as given (POSIX form), a bag message's id is
-``<bag>#<index in topic>``.
+Scan ids are stable across runs, which is what makes ``pnpgap index build --append``
+resumable: a file's id is its resolved absolute path (POSIX form), so ``./scans`` and
+``/data/scans`` name the same scans; a bag message's id is ``<resolved bag>#<topic>#<index in
+topic>``, so two LiDAR topics of one bag are different places. :attr:`ScanItem.aliases` holds
+the ids earlier versions gave (the path as typed; ``<bag>#<index>`` for one-topic bags), so
+databases built before keep resuming without duplicates.
 """
 
 from __future__ import annotations
@@ -16,7 +19,8 @@ import numpy as np
 import numpy.typing as npt
 
 from ..errors import ScanFormatError
-from . import READERS, inspect_bag, is_bag, iter_bag_scans, read_scan, reader_for
+from . import READERS, inspect_bag, is_bag, read_scan, reader_for
+from .rosbag import iter_bag_messages, pointcloud_topics
 
 __all__ = ["ScanItem", "count_scans", "expand_sources", "iter_scans"]
 
@@ -25,11 +29,16 @@ _GLOB_CHARS = frozenset("*?[")
 
 @dataclass(frozen=True)
 class ScanItem:
-    """One scan of a stream; ``load()`` reads it (files are read only when needed)."""
+    """One scan of a stream; ``load()`` reads it (files are read only when needed).
+
+    ``load()`` raises the scan's own error (a bad file, a bad bag message), so a caller can skip
+    that one scan and go on. ``aliases`` are ids earlier pnpgap versions gave the same scan.
+    """
 
     scan_id: str
     timestamp: float | None
     load: Callable[[], npt.NDArray[np.float32]]
+    aliases: tuple[str, ...] = ()
 
 
 def expand_sources(sources: Sequence[str | Path], *, format: str | None = None) -> list[Path]:
@@ -77,21 +86,71 @@ def count_scans(paths: Sequence[Path], *, topic: str | None = None) -> int:
 def iter_scans(
     paths: Sequence[Path], *, format: str | None = None, topic: str | None = None
 ) -> Iterator[ScanItem]:
-    """Yield every scan of ``paths`` (from :func:`expand_sources`) in order."""
+    """Yield every scan of ``paths`` (from :func:`expand_sources`) in order.
+
+    A bag whose storage fails part-way yields one last item whose ``load()`` raises that error,
+    so the scans of the other sources still come.
+    """
     for path in paths:
         if is_bag(path):
-            for index, (stamp_ns, points) in enumerate(iter_bag_scans(path, topic)):
-                yield ScanItem(
-                    scan_id=f"{path.as_posix()}#{index:06d}",
-                    timestamp=stamp_ns / 1e9,
-                    load=_constant(points),
-                )
+            yield from _bag_items(path, topic)
         else:
-            yield ScanItem(scan_id=path.as_posix(), timestamp=None, load=_reader(path, format))
+            given = path.as_posix()
+            scan_id = _resolved(path)
+            yield ScanItem(
+                scan_id=scan_id,
+                timestamp=None,
+                load=_reader(path, format),
+                aliases=(given,) if given != scan_id else (),
+            )
+
+
+def _bag_items(path: Path, topic: str | None) -> Iterator[ScanItem]:
+    bag = _resolved(path)
+    # Ids before the topic was part of them were <bag as given>#<index>; only a one-topic bag
+    # can be matched to them without mistaking a second topic's scans for the first's.
+    legacy = len(pointcloud_topics(path)) == 1
+    messages = iter_bag_messages(path, topic)
+    index = -1
+    while True:
+        try:
+            message = next(messages)
+        except StopIteration:
+            return
+        except ScanFormatError as err:
+            if index < 0:
+                raise  # nothing read: an unreadable bag or a topic problem
+            yield ScanItem(
+                scan_id=f"{bag}#rest-after-{index:06d}", timestamp=None, load=_raiser(err)
+            )
+            return
+        index = message.index
+        load = _constant(message.points) if message.points is not None else _raiser(message.error)
+        yield ScanItem(
+            scan_id=f"{bag}#{message.topic}#{message.index:06d}",
+            timestamp=message.stamp_ns / 1e9,
+            load=load,
+            aliases=(f"{path.as_posix()}#{message.index:06d}",) if legacy else (),
+        )
+
+
+def _resolved(path: Path) -> str:
+    """Absolute path with symlinks and ``..`` resolved, POSIX form: one id however it is spelt."""
+    try:
+        return path.resolve().as_posix()
+    except (OSError, RuntimeError):  # a symlink loop: keep the absolute spelling
+        return path.absolute().as_posix()
 
 
 def _constant(points: npt.NDArray[np.float32]) -> Callable[[], npt.NDArray[np.float32]]:
     return lambda: points
+
+
+def _raiser(error: ScanFormatError | None) -> Callable[[], npt.NDArray[np.float32]]:
+    def load() -> npt.NDArray[np.float32]:
+        raise error or ScanFormatError("a bag message without points or error")
+
+    return load
 
 
 def _reader(path: Path, format: str | None) -> Callable[[], npt.NDArray[np.float32]]:

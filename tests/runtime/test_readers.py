@@ -362,7 +362,9 @@ def test_build_database_from_a_bag_keeps_stamps_and_resumes(
     )
     assert (summary.added, summary.count, summary.total) == (3, 3, 3)
     database = PlaceDatabase.load(db)
-    assert database.scan_ids == tuple(f"{bag.as_posix()}#{i:06d}" for i in range(3))
+    assert database.scan_ids == tuple(
+        f"{bag.resolve().as_posix()}#/velodyne_points#{i:06d}" for i in range(3)
+    )
     again = build_database([bag], db, append=True, poses=tmp_path / "positions.txt")
     assert (again.added, again.skipped_existing) == (0, 3)
     from pnpgap_infer import PlaceRecognizer
