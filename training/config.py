@@ -220,6 +220,9 @@ class TrainConfig:
     # state one), else the authors' 600.
     eval_window_frames: int | None = None
     eval_radius_m: float = 10.0
+    # Validation queries selected here (sequences without an eval file) at least this far
+    # apart; the authors' eval files use 0.5 m.
+    eval_query_spacing_m: float = 0.0
     eval_top_k: int = 25
     eval_batch: int = 16
     eval_every: int = 1
@@ -241,6 +244,7 @@ class TrainConfig:
         _check_min("train.eval_batch", self.eval_batch, 1)
         _check_min("train.eval_every", self.eval_every, 1)
         _check_min("train.eval_top_k", self.eval_top_k, 1)
+        _check_min("train.eval_query_spacing_m", self.eval_query_spacing_m, 0)
         if self.max_steps_per_epoch is not None:
             _check_min("train.max_steps_per_epoch", self.max_steps_per_epoch, 1)
         if self.batch_sequences is not None:

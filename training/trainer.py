@@ -223,6 +223,19 @@ def _validation_sequences(
             "validation sequence(s) %s are also training sequences; val Recall@1 is optimistic",
             shared,
         )
+    from pnpgap.training.evaluation.protocol import eval_window_problem
+
+    for seq in val_seqs:
+        window = config.train.eval_window_frames
+        if window is None:
+            window = seq.eval_window_frames
+        problem = eval_window_problem(
+            seq.positions,
+            DEFAULT_EVAL_WINDOW if window is None else window,
+            config.train.eval_radius_m,
+        )
+        if problem is not None:
+            logger.warning("validation sequence %s: %s", seq.name, problem)
     return val_seqs
 
 
@@ -285,6 +298,7 @@ def _validate(
                 seq.segments,
                 radius_m=tc.eval_radius_m,
                 window_frames=window,
+                anchor_spacing_m=tc.eval_query_spacing_m,
                 use_segments=use_segments,
             )
         descriptors = embed_scans(

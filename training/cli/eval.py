@@ -21,6 +21,12 @@ def _non_negative(value: int | None) -> int | None:
     return value
 
 
+def _non_negative_m(value: float) -> float:
+    if not value >= 0:
+        raise typer.BadParameter(f"must be >= 0 metres, got {value}")
+    return value
+
+
 def _radius(value: float) -> float:
     if not value > 0:
         raise typer.BadParameter(f"must be > 0 metres, got {value}")
@@ -101,6 +107,13 @@ def eval_command(
     no_segments: bool = typer.Option(
         False, "--no-segments", help="No same-segment rule (KITTI, cross-domain)."
     ),
+    query_spacing_m: float = typer.Option(
+        0.0,
+        "--query-spacing",
+        callback=_non_negative_m,
+        help="Selected queries at least this many metres apart (the authors' eval files: 0.5); "
+        "shipped query files are used as they are.",
+    ),
     json_path: Path | None = typer.Option(
         None, "--json", dir_okay=False, help="Write results as JSON."
     ),
@@ -164,7 +177,11 @@ def eval_command(
 
     console = Console()
     settings = ProtocolSettings(
-        window_frames=window_frames, radius_m=radius_m, top_k=top_k, use_segments=not no_segments
+        window_frames=window_frames,
+        radius_m=radius_m,
+        top_k=top_k,
+        use_segments=not no_segments,
+        query_spacing_m=query_spacing_m,
     )
     common = {
         "settings": settings,

@@ -59,12 +59,15 @@ class ProtocolSettings:
         radius_m: true-positive radius in metres.
         top_k: length of the Recall@k curve.
         use_segments: same-segment rule (off for KITTI and cross-domain).
+        query_spacing_m: selected queries at least this far apart (the authors' eval files:
+            0.5 m; 0 = every revisiting scan); shipped query files are used as they are.
     """
 
     window_frames: int | None = None
     radius_m: float = 10.0
     top_k: int = 25
     use_segments: bool = True
+    query_spacing_m: float = 0.0
 
     def __post_init__(self) -> None:
         if self.window_frames is not None and self.window_frames < 0:
@@ -73,6 +76,8 @@ class ProtocolSettings:
             raise ValueError(f"radius_m must be > 0 metres, got {self.radius_m}")
         if self.top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {self.top_k}")
+        if not self.query_spacing_m >= 0:
+            raise ValueError(f"query_spacing_m must be >= 0 metres, got {self.query_spacing_m}")
 
 
 @dataclass(frozen=True)
@@ -263,6 +268,7 @@ def evaluate_models(
         use_segments=settings.use_segments,
         batch_size=batch_size,
         show_progress=show_progress,
+        query_spacing_m=settings.query_spacing_m,
     )
     return EvalReport(
         sequences=tuple(loaded),
@@ -308,6 +314,7 @@ def evaluate_fold_models(
         use_segments=settings.use_segments,
         batch_size=batch_size,
         show_progress=show_progress,
+        query_spacing_m=settings.query_spacing_m,
     )
     for seq_name, result in results.items():
         logger.info("%s on %s: R@1 %.3f", name, seq_name, result.recall_at_1)

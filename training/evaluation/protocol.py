@@ -22,6 +22,7 @@ from pnpgap.training.ground_truth import EvalGroundTruth
 __all__ = [
     "RetrievalResult",
     "authors_one_percent_k",
+    "eval_window_problem",
     "evaluate_place_recognition",
     "evaluate_ranked_lists",
     "one_percent_k",
@@ -47,6 +48,51 @@ def one_percent_k(num_scans: int) -> int:
 def authors_one_percent_k(num_scans: int) -> int:
     """k the authors' ``train_knn.py`` reports as "Recall@1%": max(25, round(N / 100))."""
     return max(AUTHORS_MIN_K, round(num_scans / 100))
+
+
+def eval_window_problem(
+    positions: npt.ArrayLike, window_frames: int, radius_m: float = 10.0
+) -> str | None:
+    """Why an evaluation window W does not suit a sequence, or None when it does.
+
+    W is counted in frames, so one value cannot suit every scan rate: the authors use 600 for
+    their 10 Hz sequences and 100 for GTJ23 (661 scans). Two failures are caught:
+
+    * W >= N / 2: every query's database loses at least half of the sequence, and only scans
+      after frame W can be queries (600 on GTJ23 leaves 61);
+    * the last W frames span less than ``radius_m`` of travel (median planar step x W): the
+      database then still holds the query's own pass, so Recall@1 measures the trajectory.
+
+    Args:
+        positions: (N, 2+) scan positions in metres, in scan order.
+        window_frames: W.
+        radius_m: the protocol's true-positive radius.
+    """
+    pos = np.asarray(positions, dtype=np.float64)
+    count = len(pos)
+    if count == 0:
+        return None
+    if window_frames >= count / 2:
+        return (
+            f"the evaluation window of {window_frames} frames is at least half of the "
+            f"{count} scans: only scans after frame {window_frames} can be queries"
+        )
+    if count < 2:
+        return None
+    steps = np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1)
+    moving = steps[steps > 1e-6]
+    if len(moving) == 0:
+        return None
+    step_m = float(np.median(moving))
+    span_m = step_m * window_frames
+    if span_m < radius_m:
+        return (
+            f"the evaluation window of {window_frames} frames spans about {span_m:.1f} m of "
+            f"travel (median step {step_m:.3g} m), less than the {radius_m:g} m radius: "
+            "queries can match their own pass; use a window of at least "
+            f"{int(np.ceil(radius_m / step_m - 1e-6))} frames"
+        )
+    return None
 
 
 @dataclass(frozen=True)

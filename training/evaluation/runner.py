@@ -16,7 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-from pnpgap.training.evaluation.protocol import RetrievalResult, evaluate_place_recognition
+from pnpgap.training.evaluation.protocol import (
+    RetrievalResult,
+    eval_window_problem,
+    evaluate_place_recognition,
+)
 from pnpgap.training.evaluation.report import METRICS, mean_over_folds
 from pnpgap.training.ground_truth import EvalGroundTruth
 from pnpgap.training.mining import select_eval_queries
@@ -134,8 +138,13 @@ def eval_queries_for(
     window_frames: int,
     radius_m: float = 10.0,
     use_segments: bool = True,
+    query_spacing_m: float = 0.0,
 ) -> EvalGroundTruth:
-    """The sequence's shipped queries (as the authors use them), else queries selected here."""
+    """The sequence's shipped queries (as the authors use them), else queries selected here.
+
+    ``query_spacing_m`` keeps selected queries at least that far apart (the authors' eval
+    files use 0.5 m); shipped query files are used as they are.
+    """
     if sequence.eval_ground_truth is not None:
         return sequence.eval_ground_truth
     logger.info("%s ships no eval ground truth: selecting revisit queries", sequence.name)
@@ -144,6 +153,7 @@ def eval_queries_for(
         sequence.segments,
         radius_m=radius_m,
         window_frames=window_frames,
+        anchor_spacing_m=query_spacing_m,
         use_segments=use_segments,
     )
 
@@ -167,6 +177,7 @@ def evaluate_sequence(
     batch_size: int = 16,
     show_progress: bool = False,
     descriptors: npt.NDArray[np.float32] | None = None,
+    query_spacing_m: float = 0.0,
 ) -> RetrievalResult:
     """Embed every scan of one sequence and run the paper's protocol on it.
 
@@ -179,18 +190,27 @@ def evaluate_sequence(
         batch_size: scans per model call.
         show_progress: progress bar while embedding.
         descriptors: precomputed (N, D) descriptors (skips embedding).
+        query_spacing_m: minimum spacing of selected queries (authors: 0.5 m; 0 = every scan).
 
     Returns:
-        RetrievalResult.
+        RetrievalResult. A window that does not suit the sequence is logged as a warning
+        (see :func:`~pnpgap.training.evaluation.protocol.eval_window_problem`).
     """
     data = sequence if isinstance(sequence, SequenceData) else load_sequence(sequence)
     window = _window(data, window_frames)
+    problem = eval_window_problem(data.positions, window, radius_m)
+    if problem is not None:
+        logger.warning("%s: %s", data.name, problem)
     if descriptors is None:
         descriptors = compute_descriptors(
             data, embedder, batch_size=batch_size, show_progress=show_progress
         )
     queries = eval_queries_for(
-        data, window_frames=window, radius_m=radius_m, use_segments=use_segments
+        data,
+        window_frames=window,
+        radius_m=radius_m,
+        use_segments=use_segments,
+        query_spacing_m=query_spacing_m,
     )
     return evaluate_place_recognition(
         descriptors,
@@ -228,6 +248,7 @@ def evaluate_runs(
     use_segments: bool = True,
     batch_size: int = 16,
     show_progress: bool = False,
+    query_spacing_m: float = 0.0,
 ) -> dict[str, dict[str, RetrievalResult]]:
     """Every model on every sequence (cross-domain: one model trained elsewhere, many tests).
 
@@ -249,6 +270,7 @@ def evaluate_runs(
                 use_segments=use_segments,
                 batch_size=batch_size,
                 show_progress=show_progress,
+                query_spacing_m=query_spacing_m,
             )
             for seq in sequences
         }
@@ -265,6 +287,7 @@ def evaluate_folds(
     use_segments: bool = True,
     batch_size: int = 16,
     show_progress: bool = False,
+    query_spacing_m: float = 0.0,
 ) -> dict[str, RetrievalResult]:
     """Leave-one-sequence-out: each sequence is evaluated with the model trained without it.
 
@@ -296,6 +319,7 @@ def evaluate_folds(
             use_segments=use_segments,
             batch_size=batch_size,
             show_progress=show_progress,
+            query_spacing_m=query_spacing_m,
         )
         for seq in sequences
     }
