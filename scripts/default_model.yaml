@@ -1,5 +1,5 @@
 # The shipped default model's recipe, on top of `--preset cpu-small` (see train_default_model.sh).
-# Fields come from scripts/default_model_data.sh: 45 training fields of 9 presets and 5 sensors.
+# Fields come from scripts/default_model_data.sh: 36 training fields of 9 presets and 5 sensors.
 data:
   num_points: 2048
   segment_labels: offset        # every field's rows are its own SLC classes

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # The synthetic fields of the shipped default model: training, validation and held-out test.
 #
-# 45 training fields (9 presets x 5). Kept out of training entirely: the citrus-hedgerow preset and the os0-128 sensor (both appear
-# only in the test fields). Every field is drawn with --randomize (field geometry, sensor mount,
-# noise, route) from its own seed; no seed is shared between the three splits.
+# 36 training fields (9 presets, 3 to 5 each). Kept out of training entirely: the citrus-hedgerow
+# preset and the os0-128 sensor (both appear only in the test fields). Every field is drawn
+# with --randomize (field geometry, sensor mount, noise, route) from its own seed; no seed is
+# shared between the three splits.
 # Training fields use 0.5 scans per metre (half the scans, same places), and the 64/128-beam
 # units run in their real lower-column modes (HDL-64E 1024, OS1-128 512 columns), which keeps a
 # field to about one CPU minute. Test fields are full density, full columns.
@@ -17,7 +18,7 @@ JOBS=${JOBS:-2}
 TRAIN_PRESETS=(orchard cherry strawberry-tunnel apple-young apple-leafoff vineyard
                olive-hedgerow strawberry-tabletop strawberry-beds)
 ALL_PRESETS=("${TRAIN_PRESETS[@]}" citrus-hedgerow)
-# Five fields per training preset; the sensors rotate so each preset sees several units.
+# Three fields per training preset; the sensors rotate so each preset sees several units.
 TRAIN_SENSORS=(vlp-32c vlp-16 hdl-64e os1-128 vlp-32c livox-mid70 hdl-64e vlp-16 os1-128)
 
 columns() {
@@ -42,10 +43,12 @@ if [[ $WHAT == train || $WHAT == all ]]; then
       k=$((k + 1))
     done
   done
-  # Two more fields per training preset (seeds from 200), the sensors rotating on.
+  # A second round, cut at nine fields (seeds 200-208: two each of orchard, cherry,
+  # strawberry-tunnel and apple-young, one apple-leafoff), the sensors rotating on.
   seed=200
   for preset in "${TRAIN_PRESETS[@]}"; do
     for _ in 1 2; do
+      if ((seed > 208)); then break 2; fi
       sensor=${TRAIN_SENSORS[$((k % ${#TRAIN_SENSORS[@]}))]}
       echo "$OUT/train --preset $preset --sensor $sensor $(columns "$sensor") --seed $seed" \
         "--scans-per-meter 0.5" >>"$jobs_file"

@@ -2,7 +2,7 @@
 # Reproduces the shipped default model (pnpgap_infer/assets/default.onnx) on a CPU, and the
 # figures of its model card (pnpgap_infer/assets/MODEL_CARD.md).
 #
-# Data: scripts/default_model_data.sh (45 randomised training fields of 9 presets and 5
+# Data: scripts/default_model_data.sh (36 randomised training fields of 9 presets and 5
 # sensors, 3 validation fields, held-out test fields of all 10 presets; the citrus-hedgerow
 # preset and the os0-128 sensor appear only in the test fields).
 # Recipe: --preset cpu-small + scripts/default_model.yaml.
