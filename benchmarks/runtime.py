@@ -4,8 +4,12 @@ For each model: parameters (M) and the time per batch of ``batch`` scans x ``poi
 (torch eager, eval, no grad); for PNPGAP also the exported ONNX model through the deployable
 runtime (``pnpgap_infer.runtime.DescriptorModel``). Ratios are taken against PNPGAP torch eager
 *in the same run*, so a busy shared CPU shifts all rows together. The paper's numbers (RTX 3090)
-are printed beside ours. A second table splits the per-scan latency of ``PlaceRecognizer``
-into read, preprocess, descriptor and search.
+are printed beside ours. Models that turn points into another input inside ``forward``
+(OverlapTransformer's projection, LOGG3D's voxelisation) also get that preprocessing and the
+network timed apart. Every model gets the same warm-up calls (at least 3, 10 on CUDA), and the
+thread counts reported are read back from torch and from the onnxruntime sessions. A second
+table splits the per-scan latency of ``PlaceRecognizer`` into read, preprocess, descriptor and
+search.
 
 All models are random-initialised: runtime does not depend on the weights.
 """
@@ -13,6 +17,7 @@ All models are random-initialised: runtime does not depend on the weights.
 from __future__ import annotations
 
 import logging
+import os
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -53,9 +58,16 @@ REFERENCE_PARAMS = {
     "overlap_transformer": 48_151_440,
     "logg3d": 8_834_583,
 }
+# Constructor arguments that make each model the one the paper compared: the authors' factory
+# feeds OverlapTransformer a 3 x 256 x 256 BEV image.
+MODEL_HPARAMS: dict[str, dict[str, Any]] = {"overlap_transformer": {"projection": "bev"}}
 # Speed targets for the PNPGAP runtime on a 2-core CPU, 20 scans x 10k points per batch.
 TARGET_ORT_MS = 40.0
 TARGET_SPEEDUP = 5.0
+# Fewest untimed calls per model: lazy allocations and kernel choice settle within a few; CUDA
+# also compiles kernels and grows its allocator on the first calls.
+MIN_WARMUP = 3
+MIN_WARMUP_CUDA = 10
 
 
 @dataclass(frozen=True)
@@ -65,7 +77,7 @@ class RuntimeConfig:
     Attributes:
         batch, points: scans per batch and points per scan (paper: 20 x 10,000).
         repeats, warmup: timed and untimed calls per model (median and spread are reported);
-            the compared models get at most one warm-up call.
+            every model gets the same ``max(warmup, 3)`` warm-up calls (10 on CUDA).
         threads: torch and onnxruntime intra-op threads; ``None`` keeps the libraries' default.
         device: ``"cpu"`` or ``"cuda"`` (torch models only; onnxruntime stays on CPU).
         models: registry names to time (PNPGAP is always included: the ratios need it).
@@ -115,6 +127,19 @@ class RuntimeConfig:
             raise ValueError(f"unknown model(s) {unknown}; choose from {', '.join(MODELS)}")
 
 
+def effective_warmup(config: RuntimeConfig) -> int:
+    """Untimed calls each model gets: the requested count, at least 3 (10 on CUDA)."""
+    return max(config.warmup, MIN_WARMUP_CUDA if config.device == "cuda" else MIN_WARMUP)
+
+
+def _os_threads() -> int | None:
+    """Threads of this process now (Linux ``/proc``), or None where that is not readable."""
+    try:
+        return len(os.listdir("/proc/self/task"))
+    except OSError:
+        return None
+
+
 @contextmanager
 def _torch_threads(threads: int | None) -> Iterator[None]:
     """Set torch's intra-op threads for the run only, restoring the caller's setting."""
@@ -147,14 +172,50 @@ def _param_count(model: Any) -> int:
     return int(sum(p.numel() for p in model.parameters()))
 
 
+def _split_steps(
+    model: Any, tensor: Any
+) -> tuple[Callable[[], object], Callable[[], object]] | None:
+    """(preprocessing, network) calls for models that convert points inside ``forward``."""
+    import torch
+
+    if hasattr(model, "project") and hasattr(model, "forward_image"):
+        with torch.inference_mode():
+            image = model.project(tensor)
+
+        def project() -> object:
+            with torch.inference_mode():
+                return model.project(tensor)
+
+        def network() -> object:
+            with torch.inference_mode():
+                return model.forward_image(image)
+
+        return project, network
+    if hasattr(model, "voxelize") and hasattr(model, "forward_voxels"):
+        with torch.inference_mode():
+            voxels = model.voxelize(tensor)
+
+        def voxelize() -> object:
+            with torch.inference_mode():
+                return model.voxelize(tensor)
+
+        def sparse_network() -> object:
+            with torch.inference_mode():
+                return model.forward_voxels(voxels, tensor.shape[0])
+
+        return voxelize, sparse_network
+    return None
+
+
 def _time_torch(
     kind: str, batch: npt.NDArray[np.float32], config: RuntimeConfig, repeats: int
-) -> tuple[int, Timing, Any]:
+) -> tuple[int, Timing, Any, dict[str, Any]]:
+    """(parameters, time of the whole forward, model, preprocessing/network split or {})."""
     import torch
     from pnpgap.training.models.registry import build_descriptor_model
 
     torch.manual_seed(config.seed)
-    model = build_descriptor_model(kind, {}).eval().to(config.device)
+    model = build_descriptor_model(kind, MODEL_HPARAMS.get(kind, {})).eval().to(config.device)
     tensor = torch.from_numpy(batch).to(config.device)
     sync: Callable[[], None] | None = torch.cuda.synchronize if config.device == "cuda" else None
 
@@ -162,10 +223,17 @@ def _time_torch(
         with torch.inference_mode():
             model(tensor)
 
-    # One warm-up call is plenty for the compared models, which take seconds per batch on a CPU.
-    warmup = config.warmup if kind == "pgap" else min(config.warmup, 1)
+    warmup = effective_warmup(config)
     timing = time_call(step, repeats=repeats, warmup=warmup, sync=sync)
-    return _param_count(model), timing, model
+    split: dict[str, Any] = {}
+    steps = _split_steps(model, tensor)
+    if steps is not None:
+        prep, net = steps
+        split = {
+            "preprocess": time_call(prep, repeats=repeats, warmup=warmup, sync=sync).to_dict(),
+            "network": time_call(net, repeats=repeats, warmup=warmup, sync=sync).to_dict(),
+        }
+    return _param_count(model), timing, model, split
 
 
 def _export_pgap(model: Any, folder: Path, num_points: int) -> Path:
@@ -185,12 +253,42 @@ def _export_pgap(model: Any, folder: Path, num_points: int) -> Path:
 
 def _time_onnx(
     model_path: Path, batch: npt.NDArray[np.float32], config: RuntimeConfig, workers: int
-) -> Timing:
+) -> tuple[Timing, dict[str, Any]]:
+    """Time one ONNX model; also returns the threads its session really runs with.
+
+    ``intra_op_threads`` is the session's setting read back from onnxruntime (0 means its
+    default: one per physical core); ``pool_threads_started`` counts the threads the process
+    gained while the session was created (its intra-op pool, the caller's thread excluded).
+    """
     from pnpgap_infer.runtime import DescriptorModel
 
     threads = config.threads if workers == 1 else 1
+    before = _os_threads()
     runtime = DescriptorModel.from_files(model_path, threads=threads, workers=workers)
-    return time_call(lambda: runtime.embed(batch), repeats=config.repeats, warmup=config.warmup)
+    after = _os_threads()
+    session = getattr(runtime, "_session")  # noqa: B009  (a benchmark reads the live session)
+    options = session.get_session_options()
+    used = {
+        "intra_op_threads": int(options.intra_op_num_threads),
+        "inter_op_threads": int(options.inter_op_num_threads),
+        "pool_threads_started": (after - before) if before is not None and after else None,
+        "workers": workers,
+    }
+    warmup = effective_warmup(config)
+    timing = time_call(lambda: runtime.embed(batch), repeats=config.repeats, warmup=warmup)
+    return timing, used
+
+
+def _ort_label(precision: str, used: dict[str, Any], name: str = "") -> str:
+    """Backend label from the threads the session reports, not from the request."""
+    intra = used["intra_op_threads"]
+    pool = used["pool_threads_started"]
+    if intra == 0:
+        intra_text = f"default={pool + 1}" if pool is not None else "default"
+    else:
+        intra_text = str(intra)
+    file_part = f" {name}" if name else ""
+    return f"onnxruntime {precision}{file_part} (threads={intra_text}, workers={used['workers']})"
 
 
 def _time_extra_onnx(
@@ -203,9 +301,9 @@ def _time_extra_onnx(
     workers = config.threads or 1
     for path in config.extra_onnx:
         meta = read_model_meta(path)
-        label = f"onnxruntime {meta.precision} {path.name} (threads=1, workers={workers})"
-        timing = _time_onnx(path, batch, config, workers)
-        rows.append(_row("pgap", label, "cpu", params, timing))
+        timing, used = _time_onnx(path, batch, config, workers)
+        label = _ort_label(meta.precision, used, path.name)
+        rows.append(_row("pgap", label, "cpu", params, timing, threads=used))
     return rows
 
 
@@ -239,7 +337,7 @@ def _end_to_end(model_path: Path, folder: Path, config: RuntimeConfig) -> dict[s
             recognizer.describe(read_scan(scan_path), source=str(scan_path)), k=5
         ),
     }
-    warmup = max(1, config.warmup)
+    warmup = effective_warmup(config)
     timings = {
         name: time_call(fn, repeats=config.e2e_repeats, warmup=warmup).to_dict()
         for name, fn in steps.items()
@@ -276,22 +374,42 @@ def run_runtime(config: RuntimeConfig, *, show_progress: bool = False) -> dict[s
     with _torch_threads(config.threads), tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         pgap_model = None
+        torch_threads = {
+            "intra_op_threads": torch.get_num_threads(),
+            "inter_op_threads": torch.get_num_interop_threads(),
+        }
         for kind in track(kinds, description="models", show_progress=show_progress):
             repeats = config.repeats if kind == "pgap" else (config.heavy_repeats or config.repeats)
             logger.info("timing %s (torch eager, %s, %d repeats)", kind, config.device, repeats)
-            params, timing, model = _time_torch(kind, batch, config, repeats)
+            params, timing, model, split = _time_torch(kind, batch, config, repeats)
             if kind == "pgap":
                 pgap_model = model
-            rows.append(_row(kind, "torch eager", config.device, params, timing))
+            rows.append(
+                _row(
+                    kind,
+                    "torch eager",
+                    config.device,
+                    params,
+                    timing,
+                    threads=torch_threads,
+                    split=split,
+                )
+            )
         if config.onnx and pgap_model is not None:
             model_path = _export_pgap(pgap_model, folder, config.points)
             threads = config.threads or 1
-            variants = [(1, f"onnxruntime fp32 (threads={config.threads})")]
-            if threads > 1:
-                variants.append((threads, f"onnxruntime fp32 (threads=1, workers={threads})"))
-            for workers, label in variants:
-                timing = _time_onnx(model_path, batch, config, workers)
-                rows.append(_row("pgap", label, "cpu", _param_count(pgap_model), timing))
+            for workers in (1, threads) if threads > 1 else (1,):
+                timing, used = _time_onnx(model_path, batch, config, workers)
+                rows.append(
+                    _row(
+                        "pgap",
+                        _ort_label("fp32", used),
+                        "cpu",
+                        _param_count(pgap_model),
+                        timing,
+                        threads=used,
+                    )
+                )
             if config.end_to_end:
                 e2e = _end_to_end(model_path, folder, config)
         if pgap_model is not None:
@@ -306,6 +424,11 @@ def run_runtime(config: RuntimeConfig, *, show_progress: bool = False) -> dict[s
             **asdict(config),
             "models": list(config.models),
             "extra_onnx": [str(path) for path in config.extra_onnx],
+            "warmup_used": effective_warmup(config),
+        },
+        "threads_used": {
+            "torch": torch_threads,
+            "onnxruntime": [r["threads"] for r in rows if r["backend"].startswith("onnxruntime")],
         },
         "models": rows,
         "end_to_end": e2e,
@@ -315,7 +438,16 @@ def run_runtime(config: RuntimeConfig, *, show_progress: bool = False) -> dict[s
     return result
 
 
-def _row(kind: str, backend: str, device: str, params: int, timing: Timing) -> dict[str, Any]:
+def _row(
+    kind: str,
+    backend: str,
+    device: str,
+    params: int,
+    timing: Timing,
+    *,
+    threads: dict[str, Any],
+    split: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     paper_params_m, paper_ms = PAPER[kind]
     return {
         "model": kind,
@@ -328,11 +460,14 @@ def _row(kind: str, backend: str, device: str, params: int, timing: Timing) -> d
         "paper_ms_rtx3090": paper_ms,
         "paper_ratio_to_pnpgap": paper_ms / PAPER["pgap"][1],
         "time": timing.to_dict(),
+        "threads": dict(threads),
+        "preprocess_time": (split or {}).get("preprocess"),
+        "network_time": (split or {}).get("network"),
     }
 
 
 def _targets(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Issue 6 speed targets, for the onnxruntime rows against PNPGAP torch eager."""
+    """The speed targets (module constants), for the onnxruntime rows against torch eager."""
     torch_ms = rows[0]["time"]["median_ms"]
     ort = [r for r in rows if r["backend"].startswith("onnxruntime")]
     if not ort:
@@ -356,15 +491,21 @@ def runtime_tables(result: dict[str, Any]) -> list[Table]:
     rows = []
     for r in result["models"]:
         t = r["time"]
+        backend = r["backend"]
+        if backend == "torch eager":
+            backend += f" (threads={r['threads']['intra_op_threads']})"
+        prep, net = r.get("preprocess_time"), r.get("network_time")
         rows.append(
             (
-                f"{r['label']} [{r['backend']}]",
+                f"{r['label']} [{backend}]",
                 f"{r['params'] / 1e6:.3f}",
                 f"{r['reference_params'] / 1e6:.3f}",
                 f"{r['paper_params_m']:.1f}",
                 f"{t['mean_ms']:.1f}",
                 f"{t['median_ms']:.1f}",
                 f"{t['min_ms']:.1f}-{t['max_ms']:.1f} (n={t['repeats']})",
+                f"{prep['median_ms']:.1f}" if prep else "-",
+                f"{net['median_ms']:.1f}" if net else "-",
                 f"{r['ratio_to_pnpgap_torch']:.2f}x",
                 f"{r['paper_ms_rtx3090']:.2f}",
                 f"{r['paper_ratio_to_pnpgap']:.2f}x",
@@ -372,14 +513,17 @@ def runtime_tables(result: dict[str, Any]) -> list[Table]:
         )
     note = (
         "Params: ours (trainable parameters as built here), ref (the authors' factory, incl. "
-        "layers never used in forward), paper. Ratio: median / PNPGAP torch-eager median in "
-        "this run. Paper: RTX 3090 mean."
+        "layers never used in forward), paper. prep/net: medians of the preprocessing inside "
+        "forward (projection, voxelisation) and of the network alone, timed separately. Ratio: "
+        "median / PNPGAP torch-eager median in this run. Paper: RTX 3090 mean. Threads: as "
+        f"torch and onnxruntime report them; {cfg.get('warmup_used', cfg['warmup'])} warm-up "
+        "calls per model."
     )
     tables = [
         Table(
             title=(
                 f"Runtime per batch of {cfg['batch']} scans x {cfg['points']} points "
-                f"({cfg['device']}, threads={cfg['threads']})"
+                f"({cfg['device']}, threads requested: {cfg['threads'] or 'library default'})"
             ),
             columns=(
                 "model [backend]",
@@ -389,6 +533,8 @@ def runtime_tables(result: dict[str, Any]) -> list[Table]:
                 "mean [ms]",
                 "median [ms]",
                 "spread [ms]",
+                "prep [ms]",
+                "net [ms]",
                 "ratio",
                 "paper [ms]",
                 "paper ratio",
@@ -403,7 +549,7 @@ def runtime_tables(result: dict[str, Any]) -> list[Table]:
             title=tables[0].title,
             columns=tables[0].columns,
             rows=tables[0].rows,
-            note=note + f" Targets (issue 6): onnxruntime <= {targets['max_ms']:.0f} ms: "
+            note=note + f" Targets: onnxruntime <= {targets['max_ms']:.0f} ms: "
             f"{'met' if targets['meets_max_ms'] else 'NOT met'} "
             f"({targets['best_onnxruntime_median_ms']:.1f} ms); >= "
             f"{targets['min_speedup']:.0f}x torch eager: "

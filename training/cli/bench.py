@@ -1,7 +1,10 @@
 """``pnpgap bench runtime | query-scaling | retrieval``: the paper's tables, measured here.
 
-Thin wrappers over :mod:`benchmarks`; they need the repository's ``benchmarks`` package (and
-torch for ``runtime``/``retrieval``), imported inside the command bodies.
+Thin wrappers over :mod:`benchmarks`, imported inside the command bodies; every command runs
+from a checkout (``benchmarks`` is not in the wheel). ``query-scaling`` and ``loop-closure``
+need only the runtime install; ``runtime`` and ``train`` need the ``train`` extra (torch), and
+``retrieval`` needs it to train (its baselines and ONNX models run without). A command whose
+extra is missing says which one in a single line.
 """
 
 from __future__ import annotations
@@ -85,10 +88,15 @@ def _checkout_on_path() -> None:
         sys.path.append(str(root))
 
 
-def _benchmarks_missing(err: ImportError) -> ImportError:
+def _benchmarks_missing(err: ImportError, *, torch: bool = True) -> ImportError:
+    """The install hint for a bench command whose ``benchmarks`` import failed."""
+    install = (
+        "pip install -e '.[train]' (CPU torch first, as the README says)"
+        if torch
+        else "pip install -e . (the runtime install is enough)"
+    )
     return ImportError(
-        "pnpgap bench runs from a checkout of the pnpgap repository: in it, "
-        f"pip install -e '.[train]' (CPU torch first, as the README says): {err}"
+        f"pnpgap bench runs from a checkout of the pnpgap repository: in it, {install}: {err}"
     )
 
 
@@ -129,6 +137,8 @@ def runtime(
     ),
 ) -> None:
     """Parameters and time per batch of every model, side by side (the paper's runtime table).
+
+    Needs the train extra (torch). OverlapTransformer runs on the authors' BEV input.
 
     Examples:
 
@@ -187,6 +197,8 @@ def query_scaling(
 ) -> None:
     """FAISS search latency, memory and recall@1 (vs exact) against database size.
 
+    Runs from the runtime install (numpy, faiss, rich).
+
     Examples:
 
         pnpgap bench query-scaling --threads 1 --json scaling.json
@@ -204,7 +216,7 @@ def query_scaling(
             sizes_with_million,
         )
     except ImportError as err:
-        raise _benchmarks_missing(err) from err
+        raise _benchmarks_missing(err, torch=False) from err
     try:
         config = QueryScalingConfig(
             sizes=sizes_with_million(parse_sizes(sizes), million),

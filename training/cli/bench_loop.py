@@ -59,7 +59,7 @@ def loop_closure(
         _checkout_on_path()
         from benchmarks.loop_closure import LoopClosureConfig, parse_fields, run_loop_closure
     except ImportError as err:
-        raise _benchmarks_missing(err) from err
+        raise _benchmarks_missing(err, torch=False) from err
     try:
         config = LoopClosureConfig(
             data=str(data) if data is not None else None,

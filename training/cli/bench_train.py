@@ -10,6 +10,7 @@ from pathlib import Path
 
 import typer
 
+from ._torch_side import import_torch_side
 from .bench import _benchmarks_missing, _checkout_on_path, _emit, bench_app
 
 
@@ -58,6 +59,7 @@ def train_speed(
 
         pnpgap bench train --preset ci-tiny --steps 2 --rounds 1 --before loss.pool_negatives=2
     """
+    import_torch_side("pnpgap.training.trainer", what="pnpgap bench train")
     try:
         _checkout_on_path()
         from benchmarks.train_speed import TrainSpeedConfig, run_train_speed

@@ -414,7 +414,10 @@ class LOGG3D(nn.Module):
 
     def local_features(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, 3) -> (per-voxel features (M, c), batch index (M,))."""
-        x = self.voxelize(points)
+        return self.voxel_features(self.voxelize(points))
+
+    def voxel_features(self, x: SparseVoxels) -> tuple[torch.Tensor, torch.Tensor]:
+        """Base voxels from :meth:`voxelize` -> (per-voxel features (M, c), batch index (M,))."""
         ctx = _Context()
         ctx.coords[1] = x.coords
         pc = x.coords  # the "points" of SPVCNN are the base voxels, as in LOGG3D-Net
@@ -435,10 +438,14 @@ class LOGG3D(nn.Module):
         z3 = _voxel_to_point(y4, pc, ctx) + self.point_mlps[2](z2)
         return self.classifier(z3), pc[:, 0]
 
+    def forward_voxels(self, x: SparseVoxels, batch_size: int) -> torch.Tensor:
+        """The network after voxelisation (timed apart from it): voxels -> (B, d) descriptors."""
+        features, batch = self.voxel_features(x)
+        return second_order_pool(features, batch, batch_size)
+
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """points: (B, N, 3) float32 -> descriptors (B, local_dim**2), unit L2 norm."""
-        features, batch = self.local_features(points)
-        return second_order_pool(features, batch, points.shape[0])
+        return self.forward_voxels(self.voxelize(points), points.shape[0])
 
     def hparams(self) -> dict[str, object]:
         """Constructor arguments, saved in checkpoints so a model rebuilds without guessing."""
