@@ -51,7 +51,7 @@ PAPER: dict[str, tuple[float, float]] = {
     "overlap_transformer": (48.2, 11.7),
     "logg3d": (8.8, 103.5),
 }
-# The compared implementations as built by the authors' factory (shared notes, section h).
+# The compared implementations as the authors' factory builds them (parameters).
 REFERENCE_PARAMS = {
     "pgap": 89_520,
     "pointnetvlad": 19_787_081,

@@ -2,7 +2,7 @@
 
 Architecture as in the paper (Sec. III: an SPVCNN backbone giving 16-d local features, second-
 order pooling with eigenvalue power normalisation) and the code the PointNetPGAP authors
-compared against (shared notes, section h: 8,834,583 parameters):
+compared against (8,834,583 parameters as their factory builds it):
 
 * SPVCNN with channel ratio cr = 0.64: widths int(0.64 * [32, 32, 64, 128, 256, 256, 128, 96,
   96]) = [20, 20, 40, 81, 163, 163, 81, 61, 61]; a stem of two 3^3 convs; four down stages (2^3

@@ -1,6 +1,6 @@
 """PointNetPGAP: PointNet without T-Net, c=16 local features, GAP + PFI, FC to d, L2 norm.
 
-Paper Sec. III-B; layer layout as in the authors' code (see shared notes, section a):
+Paper Sec. III-B; layer layout as in the authors' code:
 pointwise 3-64-64 | 64-128-c, each Linear + BatchNorm + ReLU (ReLU after the last one too),
 aggregator, Linear to d (no activation), L2 normalisation.
 

@@ -3,7 +3,7 @@
 Layer sizes follow the paper (Sec. 4 and its network figure: PointNet up to the layer before max
 pooling, 1024-d local features, NetVLAD with K = 64 clusters, a fully connected compression to
 the output size, context gating) and the implementation the PointNetPGAP authors compared
-against (see shared notes, section h; 19,787,081 parameters there):
+against (19,787,081 parameters as their factory builds it):
 
 * input T-Net (k=3) and feature T-Net (k=64): shared MLP k-64-128-1024, max pool, FC 1024-512-256,
   FC 256 -> k*k. Uy & Lee (like PointNet) zero only that last layer, so each transform starts as
