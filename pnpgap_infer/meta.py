@@ -148,6 +148,7 @@ class ModelMeta:
         preprocess = converted.get("preprocess", {})
         if not isinstance(preprocess, dict):
             raise TypeError(f"'preprocess' must be an object, got {type(preprocess).__name__}")
+        _check_preprocess_types(preprocess)
         converted["preprocess"] = PreprocessConfig.from_dict(preprocess)
         extra = converted.get("extra", {})
         if not isinstance(extra, dict):
@@ -193,6 +194,29 @@ def _check_types(values: dict[str, Any]) -> None:
     parity = values.get("parity_max_abs_error")
     if parity is not None and (isinstance(parity, bool) or not isinstance(parity, int | float)):
         raise TypeError(f"'parity_max_abs_error' must be a number, got {parity!r}")
+
+
+# Preprocessing keys by JSON type: "center": "no" would be truthy, 1024.0 points not an index.
+_PREPROCESS_INTS = ("num_points", "min_points", "seed")
+_PREPROCESS_NUMBERS = ("min_range_m", "max_range_m")
+_PREPROCESS_BOOLS = ("center",)
+
+
+def _check_preprocess_types(values: dict[str, Any]) -> None:
+    """Reject ill-typed preprocessing values; the message names the key (as ``preprocess.x``)."""
+    for key in _PREPROCESS_INTS:
+        value = values.get(key)
+        if key in values and (isinstance(value, bool) or not isinstance(value, int)):
+            raise TypeError(f"'preprocess.{key}' must be an integer, got {value!r}")
+    for key in _PREPROCESS_NUMBERS:
+        value = values.get(key)
+        if value is None and key == "max_range_m":
+            continue
+        if key in values and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise TypeError(f"'preprocess.{key}' must be a number, got {value!r}")
+    for key in _PREPROCESS_BOOLS:
+        if key in values and not isinstance(values[key], bool):
+            raise TypeError(f"'preprocess.{key}' must be true or false, got {values[key]!r}")
 
 
 def meta_path_for(onnx_path: str | Path) -> Path:

@@ -384,7 +384,8 @@ class DescriptorModel:
                 f"(1, {self.descriptor_dim}) from the sidecar"
             )
         norm = float(np.linalg.norm(descriptors[0]))
-        if abs(norm - 1.0) > _UNIT_NORM_TOLERANCE:
+        # Written so that NaN fails too: every comparison with NaN is False.
+        if not abs(norm - 1.0) <= _UNIT_NORM_TOLERANCE:
             raise ModelContractError(
                 f"{self._model_path}: warm-up descriptor has L2 norm {norm:.6f}, expected 1 "
                 "(the graph must end with an L2 normalisation)"

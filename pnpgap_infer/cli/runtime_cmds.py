@@ -1,7 +1,8 @@
 """``pnpgap index build``, ``pnpgap query`` and ``pnpgap info``: thin wrappers over the runtime.
 
-Paths are checked by the library (not by ``exists=True``), so a missing or damaged file is one
-red error line naming it and exit code 1, like every other bad input.
+Paths are checked by the library, not by click (``exists=True``, and ``readable``, which click
+turns on by default), so a missing, unreadable or damaged file is one red error line naming it
+and exit code 1, like every other bad input, never a usage box with exit code 2.
 """
 
 from __future__ import annotations
@@ -44,12 +45,21 @@ def index_build(
     scans: list[str] = typer.Argument(
         ..., help="Scan files, folders, glob patterns ('seq/*.bin') and bags, in order."
     ),
-    db: Path = typer.Option(..., "--db", help="Database to write (index.faiss + index.json)."),
+    db: Path = typer.Option(
+        ..., "--db", readable=False, help="Database to write (index.faiss + index.json)."
+    ),
     model: Path | None = typer.Option(
-        None, "--model", help="ONNX model (default: the database's own, or the shipped one)."
+        None,
+        "--model",
+        readable=False,
+        help="ONNX model (default: the database's own, or the shipped one).",
     ),
     poses: Path | None = typer.Option(
-        None, "--poses", help="positions.txt: one 'x y z' line per scan, in order."
+        None,
+        "--poses",
+        readable=False,
+        help="Poses: one 'x y z' or KITTI 3x4 line per scan, in order, or a TUM trajectory "
+        "('t x y z qx qy qz qw', interpolated at the bags' stamps).",
     ),
     format: str | None = typer.Option(
         None, "--format", help="Reader overriding extensions: bin, npy, pcd, ply."
@@ -74,7 +84,9 @@ def index_build(
         "(relative_pose; needs small_gicp).",
     ),
     save_every: int = typer.Option(100, "--save-every", min=1, help="Save every N new scans."),
-    skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip unreadable/empty scans."),
+    skip_bad: bool = typer.Option(
+        False, "--skip-bad", help="Log and skip any scan that fails (unreadable, bad, empty)."
+    ),
     threads: int | None = typer.Option(
         None, "--threads", callback=_check_threads, help="onnxruntime intra-op threads."
     ),
@@ -127,10 +139,17 @@ def index_build(
 
 @app.command()
 def query(
-    scan: Path = typer.Argument(..., help="The query scan (.bin, .npy, .pcd, .ply)."),
-    db: Path = typer.Option(..., "--db", help="The database (index.faiss or index.json)."),
+    scan: Path = typer.Argument(
+        ..., readable=False, help="The query scan (.bin, .npy, .pcd, .ply)."
+    ),
+    db: Path = typer.Option(
+        ..., "--db", readable=False, help="The database (index.faiss or index.json)."
+    ),
     model: Path | None = typer.Option(
-        None, "--model", help="ONNX model (default: the one the database was built with)."
+        None,
+        "--model",
+        readable=False,
+        help="ONNX model (default: the one the database was built with).",
     ),
     k: int = typer.Option(5, "-k", "--top-k", min=1, help="Number of matches."),
     format: str | None = typer.Option(None, "--format", help="Reader: bin, npy, pcd, ply."),
@@ -195,7 +214,9 @@ def query(
 
 @app.command()
 def info(
-    file: Path = typer.Argument(..., help="A model (.onnx), database (.faiss), bag or scan."),
+    file: Path = typer.Argument(
+        ..., readable=False, help="A model (.onnx), database (.faiss), bag or scan."
+    ),
     format: str | None = typer.Option(None, "--format", help="Read FILE as this scan format."),
     topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic of a bag."),
     as_json: bool = typer.Option(False, "--json", help="Print the facts as JSON."),
