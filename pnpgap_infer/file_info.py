@@ -10,7 +10,7 @@ import numpy as np
 
 from .errors import ScanFormatError
 from .index import DATABASE_KIND, PlaceDatabase, manifest_path_for, map_model_file
-from .io import READERS, inspect_bag, is_bag, read_scan
+from .io import READERS, inspect_bag, is_bag, pointcloud_topics, read_scan
 
 __all__ = ["describe_file", "file_kind"]
 
@@ -75,6 +75,16 @@ def describe_file(
         }
         return facts
     if kind == "bag":
+        if topic is None:
+            topics = pointcloud_topics(path)
+            if len(topics) > 1:  # nothing to choose for the user: list every LiDAR topic
+                return {
+                    "kind": "bag",
+                    "path": str(path),
+                    "topics": topics,
+                    "scans": sum(topics.values()),
+                    "choose": "several PointCloud2 topics: pass --topic to build from one",
+                }
         info = inspect_bag(path, topic)
         return {"kind": "bag", "path": str(path), "topic": info.topic, "scans": info.count}
     return _scan_facts(path, format)
