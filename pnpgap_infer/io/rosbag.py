@@ -19,6 +19,7 @@ import numpy.typing as npt
 
 from ..errors import ScanFormatError
 from ..hints import needs
+from ._common import MAX_SCAN_POINTS
 
 __all__ = [
     "BAG_SUFFIXES",
@@ -96,9 +97,10 @@ def _bag_errors() -> tuple[type[BaseException], ...]:
     from rosbags.rosbag1 import ReaderError as Ros1ReaderError
     from rosbags.rosbag2 import ReaderError as Ros2ReaderError
 
+    # rosbags checks some record layouts with assert; a declared size can overflow a read.
     return (
         AnyReaderError, Ros1ReaderError, Ros2ReaderError, ValueError, KeyError, IndexError,
-        TypeError, OSError, struct.error,
+        TypeError, OSError, struct.error, AssertionError, OverflowError, MemoryError,
     )  # fmt: skip
 
 
@@ -259,8 +261,18 @@ def decode_pointcloud2(msg: Any, *, source: str = "PointCloud2") -> npt.NDArray[
     data = np.frombuffer(
         bytes(msg.data) if not isinstance(msg.data, np.ndarray) else msg.data, np.uint8
     )
+    if min(height, width, point_step, row_step) < 0:
+        raise ScanFormatError(
+            f"{source}: PointCloud2 height {height}, width {width}, point_step {point_step}, "
+            f"row_step {row_step}; expected values >= 0"
+        )
     if height * width == 0:
         return np.zeros((0, 3 + len(extra)), dtype=np.float32)
+    if height * width > MAX_SCAN_POINTS:
+        raise ScanFormatError(
+            f"{source}: PointCloud2 of {height} x {width} points exceeds the {MAX_SCAN_POINTS} "
+            "points a scan may hold"
+        )
     if row_step < width * point_step or data.size < height * row_step:
         raise ScanFormatError(
             f"{source}: PointCloud2 data has {data.size} bytes, expected height {height} x "
@@ -275,7 +287,7 @@ def decode_pointcloud2(msg: Any, *, source: str = "PointCloud2") -> npt.NDArray[
             raise ScanFormatError(
                 f"{source}: field {name!r} has unknown PointField datatype {field.datatype}"
             )
-        if int(field.offset) + np.dtype(kind).itemsize > point_step:
+        if int(field.offset) < 0 or int(field.offset) + np.dtype(kind).itemsize > point_step:
             raise ScanFormatError(
                 f"{source}: field {name!r} at offset {field.offset} overruns "
                 f"point_step {point_step}"

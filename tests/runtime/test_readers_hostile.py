@@ -245,3 +245,83 @@ def test_any_declared_count_is_bounded(tmp_path: Path, header: str) -> None:
         read_bounded(read_scan, path)
 
     check()
+
+
+# ----------------------------------------------------------------------------------- bags
+@FUZZ
+@given(
+    height=st.integers(-2, 2**32),
+    width=st.integers(-2, 2**32),
+    point_step=st.integers(-2, 64),
+    row_step=st.integers(-2, 2**32),
+    offsets=st.tuples(st.integers(-8, 70), st.integers(-8, 70), st.integers(-8, 70)),
+    datatype=st.integers(0, 9),
+    big=st.booleans(),
+    data=st.binary(max_size=256),
+)
+def test_any_pointcloud2_gives_points_or_one_scan_error(
+    height: int,
+    width: int,
+    point_step: int,
+    row_step: int,
+    offsets: tuple[int, int, int],
+    datatype: int,
+    big: bool,
+    data: bytes,
+) -> None:
+    from types import SimpleNamespace
+
+    from pnpgap_infer.io import decode_pointcloud2
+
+    msg = SimpleNamespace(
+        fields=[
+            SimpleNamespace(name=name, offset=offset, datatype=datatype, count=1)
+            for name, offset in zip("xyz", offsets, strict=True)
+        ],
+        height=height,
+        width=width,
+        point_step=point_step,
+        row_step=row_step,
+        is_bigendian=big,
+        data=data,
+    )
+    tracemalloc.start()
+    try:
+        try:
+            points = decode_pointcloud2(msg, source="fuzz")
+            assert points.dtype == np.float32 and points.shape[1] == 3
+        except ScanFormatError as err:
+            assert str(err).startswith("fuzz: ")
+        peak = tracemalloc.get_traced_memory()[1]
+        assert peak < BUDGET_BYTES, peak
+    finally:
+        tracemalloc.stop()
+
+
+def test_corrupt_bag_bytes_give_messages_or_one_scan_error(tmp_path: Path) -> None:
+    pytest.importorskip("rosbags")
+    from test_readers_build import write_bag  # the same directory: pytest puts it on sys.path
+
+    from pnpgap_infer.io import inspect_bag, iter_bag_messages
+
+    seed = write_bag(tmp_path / "seed.bag", [np.ones((20, 4), np.float32)] * 2).read_bytes()
+    path = tmp_path / "fuzz.bag"
+
+    @FUZZ
+    @given(
+        edits=st.lists(st.tuples(st.integers(0, len(seed) - 1), st.integers(0, 255)), max_size=8),
+        cut=st.integers(0, len(seed)),
+    )
+    def check(edits: list[tuple[int, int]], cut: int) -> None:
+        data = bytearray(seed)
+        for index, value in edits:
+            data[index] = value
+        path.write_bytes(bytes(data[:cut]))
+        try:
+            inspect_bag(path)
+            for message in iter_bag_messages(path):
+                assert (message.points is None) != (message.error is None)
+        except ScanFormatError as err:
+            assert str(path) in str(err)
+
+    check()
