@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from pathlib import Path
 
 import pytest
 
@@ -391,3 +392,19 @@ def test_second_order_pool_is_the_normalised_matrix_square_root() -> None:
         root = pooled[b].reshape(4, 4).double()
         square = root @ root
         torch.testing.assert_close(square / square.norm(), mean / mean.norm(), atol=1e-5, rtol=0)
+
+
+def test_sequence_sensor_reads_the_synthetic_metadata(tmp_path: Path) -> None:
+    from pnpgap.training.models.overlap_transformer import sequence_sensor
+
+    extracted = tmp_path / "field" / "extracted"
+    extracted.mkdir(parents=True)
+    assert sequence_sensor(tmp_path / "field") is None
+    (extracted / "synth_info.json").write_text('{"config": {"sensor": "os0-128"}}')
+    sensor = sequence_sensor(tmp_path / "field")
+    assert sensor == "os0-128"
+    model = OverlapTransformer(width=8, sensor=sensor)
+    assert (model.height, model.fov_up_deg) == (128, pytest.approx(45.354, abs=1e-3))
+    (extracted / "synth_info.json").write_text("{}")
+    with pytest.raises(ValueError, match="config.sensor"):
+        sequence_sensor(extracted)
