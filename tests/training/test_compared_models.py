@@ -406,5 +406,5 @@ def test_sequence_sensor_reads_the_synthetic_metadata(tmp_path: Path) -> None:
     model = OverlapTransformer(width=8, sensor=sensor)
     assert (model.height, model.fov_up_deg) == (128, pytest.approx(45.354, abs=1e-3))
     (extracted / "synth_info.json").write_text("{}")
-    with pytest.raises(ValueError, match="config.sensor"):
+    with pytest.raises(ValueError, match=r"config\.sensor"):
         sequence_sensor(extracted)
