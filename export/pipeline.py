@@ -132,7 +132,8 @@ def _training_calibration(checkpoint: Path) -> Path:
         candidates = [p for p in data.sequence_paths("train") if p.is_dir()]
     for entry in candidates:
         try:
-            return list_sequences(entry)[0]
+            found: Path = list_sequences(entry)[0]
+            return found
         except PnpgapError:
             continue
     raise ValueError(

@@ -97,7 +97,8 @@ def _same_sequence(first: Path, second: Path) -> bool:
     """Whether two sequence paths load the same folder (``SEQ`` and ``SEQ/extracted`` do)."""
     from pnpgap.training.sequences import load_sequence
 
-    return load_sequence(first).root.resolve() == load_sequence(second).root.resolve()
+    same: bool = load_sequence(first).root.resolve() == load_sequence(second).root.resolve()
+    return same
 
 
 def _input_layers(model_path: Path) -> list[str]:

@@ -57,7 +57,7 @@ class TNet(nn.Module):
         self.head = _mlp((1024, 512, 256))
         self.transform = nn.Linear(256, k * k)
         # A zero last layer makes the first transform exactly eye(k) under either init.
-        zeroed = [self.transform]
+        zeroed: list[nn.Module] = [self.transform]
         if init == "authors":
             zeroed += [self.pointwise, self.head]
         for param in itertools.chain.from_iterable(m.parameters() for m in zeroed):
