@@ -174,9 +174,11 @@ def build_database(
     items = iter_scans(paths, format=format, topic=topic)
     with _sigterm_as_interrupt() as stop:
         try:
-            for number, item in enumerate(
-                track(items, description="indexing", total=total, show_progress=show_progress)
+            number = -1  # the item's position among count_scans' scans (pose file line)
+            for item in track(
+                items, description="indexing", total=total, show_progress=show_progress
             ):
+                number += item.span
                 if stop.is_set():
                     raise KeyboardInterrupt("SIGTERM")
                 if _known(item, database, pending.ids):

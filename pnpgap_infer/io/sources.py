@@ -33,12 +33,15 @@ class ScanItem:
 
     ``load()`` raises the scan's own error (a bad file, a bad bag message), so a caller can skip
     that one scan and go on. ``aliases`` are ids earlier pnpgap versions gave the same scan.
+    ``span`` is how many of :func:`count_scans`' scans the item stands for: 1, or the unread
+    rest of a bag whose storage failed, so the n-th line of a pose file stays the n-th scan's.
     """
 
     scan_id: str
     timestamp: float | None
     load: Callable[[], npt.NDArray[np.float32]]
     aliases: tuple[str, ...] = ()
+    span: int = 1
 
 
 def expand_sources(sources: Sequence[str | Path], *, format: str | None = None) -> list[Path]:
@@ -109,9 +112,10 @@ def _bag_items(path: Path, topic: str | None) -> Iterator[ScanItem]:
     bag = _resolved(path)
     # Ids before the topic was part of them were <bag as given>#<index>; only a one-topic bag
     # can be matched to them without mistaking a second topic's scans for the first's.
-    legacy = len(pointcloud_topics(path)) == 1
+    topics = pointcloud_topics(path)
+    legacy = len(topics) == 1
     messages = iter_bag_messages(path, topic)
-    index = -1
+    index, name = -1, topic
     while True:
         try:
             message = next(messages)
@@ -121,10 +125,13 @@ def _bag_items(path: Path, topic: str | None) -> Iterator[ScanItem]:
             if index < 0:
                 raise  # nothing read: an unreadable bag or a topic problem
             yield ScanItem(
-                scan_id=f"{bag}#rest-after-{index:06d}", timestamp=None, load=_raiser(err)
+                scan_id=f"{bag}#{name}#rest-after-{index:06d}",
+                timestamp=None,
+                load=_raiser(err),
+                span=max(topics.get(name or "", 0) - index - 1, 0),
             )
             return
-        index = message.index
+        index, name = message.index, message.topic
         load = _constant(message.points) if message.points is not None else _raiser(message.error)
         yield ScanItem(
             scan_id=f"{bag}#{message.topic}#{message.index:06d}",

@@ -312,3 +312,33 @@ def test_sigterm_saves_progress_like_ctrl_c(folder: Path, model: Path, tmp_path:
     assert 10 <= count < 200
     summary = build_database([folder], db, append=True)
     assert (summary.skipped_existing, summary.count) == (count, 200)
+
+
+def test_a_bag_failing_part_way_keeps_later_scans_on_their_pose_lines(
+    model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from pnpgap_infer import PlaceRecognizer
+    from pnpgap_infer.io import read_scan, sources
+
+    rng = np.random.default_rng(6)
+    bag = write_bag(tmp_path / "drive.bag", [scan(rng) for _ in range(4)])
+    real = sources.iter_bag_messages
+
+    def fails_after_two(path: Path, topic: str | None = None) -> Any:
+        for message in real(path, topic):
+            if message.index == 2:
+                raise ScanFormatError(f"{path}: cannot read bag (chunk 2 is corrupt)")
+            yield message
+
+    monkeypatch.setattr(sources, "iter_bag_messages", fails_after_two)
+    single = tmp_path / "after.bin"
+    scan(rng).astype("<f4").tofile(single)
+    (tmp_path / "poses.txt").write_text("".join(f"{i} 0 0\n" for i in range(5)))
+    db = tmp_path / "map" / "index.faiss"
+    summary = build_database(
+        [bag, single], db, model=model, poses=tmp_path / "poses.txt", skip_bad=True
+    )
+    assert (summary.added, summary.skipped_bad, summary.count) == (3, 1, 3)
+    best = PlaceRecognizer(model, db).query(read_scan(single), 1, verify=False)[0]
+    assert best.scan_id.endswith("after.bin") and best.pose is not None
+    np.testing.assert_allclose(best.pose, [4, 0, 0])  # the 5th line, not the 3rd
