@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ..errors import ScanFormatError
+from ._common import MAX_SCAN_BYTES, MAX_SCAN_POINTS
 from .kitti_bin import read_kitti_bin
 from .npy import read_npy
 from .pcd import read_pcd
@@ -31,6 +32,8 @@ from .rosbag import (
 
 __all__ = [
     "BAG_SUFFIXES",
+    "MAX_SCAN_BYTES",
+    "MAX_SCAN_POINTS",
     "READERS",
     "BagInfo",
     "BagMessage",
