@@ -70,6 +70,10 @@ if [[ $WHAT == test || $WHAT == all ]]; then
   for preset in orchard vineyard strawberry-tunnel; do
     echo "$OUT/test-os0 --preset $preset --sensor os0-128 --seed 7101" >>"$jobs_file"
   done
+  # The forward-looking solid-state unit (a training sensor) on unseen seeds: a partial view.
+  for preset in orchard apple-young strawberry-tunnel; do
+    echo "$OUT/test-livox --preset $preset --sensor livox-mid70 --seed 7201" >>"$jobs_file"
+  done
 fi
 # shellcheck disable=SC2086
 xargs -P "$JOBS" -L 1 sh -c 'OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 pnpgap synth "$@" \
