@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ._index_files import is_database_manifest
 from .errors import ScanFormatError
-from .index import DATABASE_KIND, PlaceDatabase, manifest_path_for, map_model_file
+from .index import PlaceDatabase, manifest_path_for, map_model_file
 from .io import READERS, inspect_bag, is_bag, pointcloud_topics, read_scan
 
 __all__ = ["describe_file", "file_kind"]
@@ -44,10 +44,8 @@ def file_kind(path: str | Path) -> str:
 
 
 def _is_database_manifest(path: Path) -> bool:
-    try:
-        return bool(json.loads(path.read_bytes()).get("kind") == DATABASE_KIND)
-    except (OSError, ValueError, AttributeError):
-        return False
+    # Bounded and non-blocking: a FIFO, /dev/zero or a 100k-deep JSON is simply "not one".
+    return is_database_manifest(path)
 
 
 def describe_file(
