@@ -105,31 +105,43 @@ def scan_context(
             f"{source}: a scan must be an (N, 3+) array of numbers, got shape {array.shape} "
             f"dtype {array.dtype}"
         )
-    xyz = np.asarray(array[:, :3], dtype=np.float32)
+    xyz = array[:, :3] if array.dtype == np.float32 else array[:, :3].astype(np.float32)
     x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    squared = x * x + y * y
+    rings, sectors = config.num_rings, config.num_sectors
+    # Every point gets a cell; points out of range or non-finite go to one extra cell that is
+    # dropped at the end (cheaper than gathering the valid points into new arrays).
+    radius = x * x
+    radius += y * y
     # NaN ranges fail the comparison, so non-finite points drop out here too.
-    inside = np.flatnonzero((squared < np.float32(config.max_range_m**2)) & np.isfinite(z))
-    if len(inside) < config.min_points:
+    valid = radius < np.float32(config.max_range_m**2)
+    valid &= np.isfinite(z)
+    count = int(np.count_nonzero(valid))
+    if count < config.min_points:
         raise EmptyScanError(
-            f"{source}: {len(inside)} finite points within {config.max_range_m} m, a Scan Context "
+            f"{source}: {count} finite points within {config.max_range_m} m, a Scan Context "
             f"needs at least {config.min_points}"
         )
-    x, y, z = x[inside], y[inside], z[inside]
-    rings = (np.sqrt(squared[inside]) * np.float32(config.num_rings / config.max_range_m)).astype(
-        np.intp
-    )
-    np.minimum(rings, config.num_rings - 1, out=rings)
-    turns = np.arctan2(y, x) * np.float32(config.num_sectors / (2.0 * np.pi))
+    np.sqrt(radius, out=radius)
+    radius *= np.float32(rings / config.max_range_m)
+    with np.errstate(invalid="ignore"):
+        cell = radius.astype(np.intp)  # non-finite values land in the dropped cell below
+    np.minimum(cell, rings - 1, out=cell)
+    cell *= sectors
+    turns = np.arctan2(y, x)
+    turns *= np.float32(sectors / (2.0 * np.pi))
     # turns lie in [-sectors/2, sectors/2], so one wrap of the negatives equals ``% sectors``
     # (integer modulo is the slowest step on a full scan).
-    sectors = np.floor(turns).astype(np.intp)
-    sectors[sectors < 0] += config.num_sectors
-    np.minimum(sectors, config.num_sectors - 1, out=sectors)
+    with np.errstate(invalid="ignore"):
+        sector = np.floor(turns, out=turns).astype(np.intp)
+    sector[sector < 0] += sectors
+    np.minimum(sector, sectors - 1, out=sector)
+    cell += sector
+    cell[~valid] = rings * sectors
     # Heights above the lowest point are >= 0, so 0 can mark an empty cell.
-    image = np.zeros(config.num_rings * config.num_sectors, dtype=np.float32)
-    np.maximum.at(image, rings * config.num_sectors + sectors, z - z.min())
-    return image.reshape(config.num_rings, config.num_sectors)
+    lowest = np.min(z, where=valid, initial=np.inf)
+    image = np.zeros(rings * sectors + 1, dtype=np.float32)
+    np.maximum.at(image, cell, z - lowest)
+    return image[:-1].reshape(rings, sectors)
 
 
 def ring_key(context: npt.ArrayLike) -> FloatArray:

@@ -151,3 +151,26 @@ def test_kitti_scan_yaw(kitti_scan_path: Path) -> None:
         distance, yaw = scan_context_distance(scan_context(_rotate(points, -yaw_deg)), place)
         assert abs((yaw - yaw_deg + 180.0) % 360.0 - 180.0) <= 6.0
         assert distance < 0.15
+
+
+def test_image_equals_a_per_point_reference_with_bad_and_far_points() -> None:
+    rng = np.random.default_rng(5)
+    points = rng.uniform(-70, 70, (3000, 4)).astype(np.float32)
+    points[:, 2] = rng.uniform(-2, 6, 3000)
+    points[::97, 0] = np.nan
+    points[::89, 2] = np.inf
+    points[::83, 1] = -np.inf
+    config = ScanContextConfig()
+    expected = np.zeros((config.num_rings, config.num_sectors), np.float32)
+    x, y, z = (points[:, k].astype(np.float64) for k in range(3))
+    keep = np.isfinite(x) & np.isfinite(y) & np.isfinite(z) & (x * x + y * y < 50.0**2)
+    lowest = z[keep].min()
+    for xi, yi, zi in zip(x[keep], y[keep], z[keep], strict=True):
+        ring = min(int(np.hypot(xi, yi) / 50.0 * config.num_rings), config.num_rings - 1)
+        sector = int(np.floor(np.arctan2(yi, xi) / (2 * np.pi) * config.num_sectors))
+        sector = min(sector % config.num_sectors, config.num_sectors - 1)
+        expected[ring, sector] = max(expected[ring, sector], zi - lowest)
+    got = scan_context(points, config)
+    # float32 binning may move a point that lies on a cell border by one cell
+    assert np.mean(np.isclose(got, expected, atol=1e-5)) > 0.995
+    np.testing.assert_allclose(got.max(), expected.max(), atol=1e-5)
