@@ -9,7 +9,10 @@ measures each candidate's Scan Context distance. From those answers this fits, i
 2. ``sigmoid(a + b * evidence)`` of the re-ranked top-1 and ``sigmoid(a + b * similarity)`` of
    the stage-1 top-1, by logistic regression (true = within ``--radius`` m and same segment;
    a scan with no true revisit counts as false, as in the precision-recall protocol);
-3. ``verify_min_score``: the lowest score whose single-query precision reaches ``--precision``.
+3. ``verify_min_score``: the lowest score whose single-query precision reaches ``--precision``;
+4. the loop-closure gate (:class:`~pnpgap_infer.gate.LoopClosureGate`, no odometry prior):
+   replayed over the same answers for a grid of ``min_score`` x ``consecutive``, the setting
+   with the highest recall whose precision reaches ``--precision`` on every field together.
 
 Fit on validation fields, never on the fields a table reports. The result goes into the model
 sidecar (``extra["match_score"]``) with ``--write-sidecar``::
@@ -199,6 +202,81 @@ def fit_calibration(
     }
 
 
+GATE_MIN_SCORES = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
+GATE_CONSECUTIVE = (1, 2, 3)
+
+
+def _gate_outcome(
+    field: FieldAnswers, calibration: Any, gate_config: Any, radius_m: float
+) -> tuple[int, int, int]:
+    """(accepted, accepted and true, queries with a true revisit) of one gate over one field."""
+    from pnpgap_infer.gate import LoopClosureGate
+    from pnpgap_infer.index import Match
+
+    weight = calibration.stage2_similarity_weight
+    top1, evidence = _reranked(field, weight)
+    picked = np.argmax(
+        np.where(
+            field.candidates >= 0,
+            weight * np.where(field.candidates >= 0, field.similarities, 0.0)
+            - np.where(field.candidates >= 0, field.distances, 0.0),
+            -np.inf,
+        ),
+        axis=1,
+    )
+    labels = _labels(field, top1, radius_m)
+    scores = 1.0 / (1.0 + np.exp(-(calibration.stage2_bias + calibration.stage2_slope * evidence)))
+    gate = LoopClosureGate(gate_config)
+    accepted = true_accepted = 0
+    for qi, row in enumerate(top1.tolist()):
+        matches = []
+        if row >= 0:
+            x, y, z = (float(v) for v in field.positions[row])
+            similarity = float(field.similarities[qi, picked[qi]])
+            matches = [
+                Match(0, row, str(row), similarity, 0.0, (x, y, z), None, None, float(scores[qi]))
+            ]
+        if gate.update(matches) is not None:
+            accepted += 1
+            true_accepted += int(labels.is_true[qi])
+    return accepted, true_accepted, int(labels.has_revisit.sum())
+
+
+def sweep_gate(
+    fields: Sequence[FieldAnswers], calibration: Any, *, radius_m: float, precision: float
+) -> dict[str, Any]:
+    """Precision/recall of every gate setting of the grid, and the chosen one."""
+    from pnpgap_infer.gate import GateConfig
+
+    rows = []
+    for min_score in GATE_MIN_SCORES:
+        for consecutive in GATE_CONSECUTIVE:
+            config = GateConfig(min_score=min_score, consecutive=consecutive)
+            per_field = {}
+            totals = np.zeros(3, np.int64)
+            for field in fields:
+                outcome = _gate_outcome(field, calibration, config, radius_m)
+                totals += outcome
+                acc, hit, pos = outcome
+                per_field[field.name] = {
+                    "precision": round(hit / acc, 4) if acc else None,
+                    "recall": round(hit / max(pos, 1), 4),
+                }
+            acc, hit, pos = (int(v) for v in totals)
+            rows.append(
+                {
+                    "min_score": min_score,
+                    "consecutive": consecutive,
+                    "precision": round(hit / acc, 4) if acc else None,
+                    "recall": round(hit / max(pos, 1), 4),
+                    "fields": per_field,
+                }
+            )
+    good = [r for r in rows if r["precision"] is not None and r["precision"] >= precision]
+    chosen = max(good, key=lambda r: (r["recall"], -r["consecutive"])) if good else None
+    return {"grid": rows, "chosen": chosen}
+
+
 def write_sidecar(path: Path, result: dict[str, Any]) -> None:
     """Store the fit in ``extra["match_score"]`` of a model sidecar, atomically."""
     from pnpgap_infer.atomic import write_text_atomic
@@ -212,6 +290,23 @@ def write_sidecar(path: Path, result: dict[str, Any]) -> None:
         "single-query precision"
     )
     sidecar.setdefault("extra", {})[SCORE_SIDECAR_KEY] = entry
+    chosen = result.get("gate", {}).get("chosen")
+    if chosen is not None:
+        from pnpgap_infer.gate import GATE_SIDECAR_KEY, GateConfig
+
+        gate = GateConfig(min_score=chosen["min_score"], consecutive=chosen["consecutive"])
+        sidecar["extra"][GATE_SIDECAR_KEY] = {
+            **gate.to_dict(),
+            "top_k": 200,
+            "measured_on": (
+                "gate replayed over the robot loop's two-stage top-1 on "
+                f"{', '.join(result['fields'])} (validation fields): the highest recall at "
+                f">= {result['target_precision']:.0%} precision of every field together, no "
+                "odometry prior"
+            ),
+            "precision": chosen["precision"],
+            "recall": chosen["recall"],
+        }
     write_text_atomic(path, json.dumps(sidecar, indent=2) + "\n")
 
 
@@ -253,6 +348,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         for folder in _folders(args.data)
     ]
     result = fit_calibration(fields, radius_m=args.radius, precision=args.precision)
+    from pnpgap_infer.verify.score import ScoreCalibration
+
+    calibration = ScoreCalibration(**result["calibration"])
+    result["gate"] = sweep_gate(fields, calibration, radius_m=args.radius, precision=args.precision)
     text = json.dumps(result, indent=2)
     print(text)
     if args.json is not None:
