@@ -17,7 +17,16 @@ import numpy.typing as npt
 
 from .errors import DatasetError
 
-__all__ = ["POSE_FORMATS", "Poses", "read_poses", "read_positions", "read_text_lines"]
+__all__ = [
+    "POSE_FORMATS",
+    "Poses",
+    "quaternions_of",
+    "read_poses",
+    "read_positions",
+    "read_text_lines",
+    "rotations_of",
+    "trajectory_from_samples",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -128,6 +137,84 @@ class Poses:
         )
         rotations[inside] = _rotation_matrices(quats)
         return positions, rotations
+
+    def se3_at(
+        self, times_s: npt.ArrayLike, *, tolerance_s: float = 0.0, source: str = "poses"
+    ) -> npt.NDArray[np.float64]:
+        """(M, 4, 4) poses at ``times_s``; times up to ``tolerance_s`` outside the span clamp.
+
+        Raises:
+            DatasetError: no timestamps, or a time farther than ``tolerance_s`` outside the
+                trajectory (the time, the span and ``source`` are named).
+        """
+        if self.timestamps is None:
+            raise DatasetError(f"{source}: {self.format} poses have no timestamps to match")
+        times = np.asarray(times_s, dtype=np.float64).reshape(-1)
+        first, last = float(self.timestamps[0]), float(self.timestamps[-1])
+        outside = ~np.isfinite(times) | (times < first - tolerance_s) | (times > last + tolerance_s)
+        if outside.any():
+            bad = float(times[np.flatnonzero(outside)[0]])
+            raise DatasetError(
+                f"{source}: scan time {bad:.6f} s lies outside the poses' span "
+                f"[{first:.6f}, {last:.6f}] s ({int(outside.sum())} of {len(times)} scans); "
+                "expected poses covering every scan"
+            )
+        positions, rotations = self.at_times(np.clip(times, first, last))
+        out = np.tile(np.eye(4), (len(times), 1, 1))
+        out[:, :3, :3] = rotations
+        out[:, :3, 3] = positions
+        return out
+
+
+def trajectory_from_samples(
+    times_s: npt.ArrayLike,
+    positions: npt.ArrayLike,
+    quaternions_xyzw: npt.ArrayLike,
+    *,
+    source: str = "trajectory",
+) -> Poses:
+    """A timestamped trajectory (``format "tum"``) from samples such as odometry messages.
+
+    Samples are sorted by time; repeated times keep the last sample; quaternions are
+    normalised.
+
+    Raises:
+        DatasetError: no samples, non-finite values or a zero quaternion (``source`` named).
+    """
+    times = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    xyz = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    quats = np.asarray(quaternions_xyzw, dtype=np.float64).reshape(-1, 4)
+    if not len(times) or len(xyz) != len(times) or len(quats) != len(times):
+        raise DatasetError(
+            f"{source}: expected one position and quaternion per time, found {len(times)} "
+            f"times, {len(xyz)} positions, {len(quats)} quaternions"
+        )
+    finite = np.isfinite(times) & np.isfinite(xyz).all(axis=1) & np.isfinite(quats).all(axis=1)
+    if not finite.all():
+        raise DatasetError(f"{source}: sample {int(np.flatnonzero(~finite)[0])} is not finite")
+    norms = np.linalg.norm(quats, axis=1)
+    if (norms < 1e-9).any():
+        raise DatasetError(
+            f"{source}: sample {int(np.flatnonzero(norms < 1e-9)[0])} has a zero quaternion"
+        )
+    order = np.argsort(times, kind="stable")
+    times, xyz, quats, norms = times[order], xyz[order], quats[order], norms[order]
+    keep = np.append(times[1:] != times[:-1], True)
+    wxyz = quats[:, [3, 0, 1, 2]] / norms[:, None]
+    return Poses("tum", xyz[keep].copy(), _rotation_matrices(wxyz[keep]), times[keep].copy())
+
+
+def rotations_of(quaternions_xyzw: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """(M, 4) quaternions ``qx qy qz qw`` (ROS and TUM order) -> (M, 3, 3) rotations."""
+    quats = np.asarray(quaternions_xyzw, dtype=np.float64).reshape(-1, 4)
+    wxyz = quats[:, [3, 0, 1, 2]] / np.linalg.norm(quats, axis=1, keepdims=True)
+    return _rotation_matrices(wxyz)
+
+
+def quaternions_of(rotations: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """(M, 3, 3) rotations -> (M, 4) unit quaternions ``qx qy qz qw`` (ROS and TUM order)."""
+    wxyz = _quaternions(np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3))
+    return np.ascontiguousarray(wxyz[:, [1, 2, 3, 0]])
 
 
 def read_poses(path: str | Path) -> Poses:

@@ -2,13 +2,14 @@
 
 Every command is a thin wrapper over a library function. Heavy imports (onnxruntime, faiss,
 torch for ``export``/``train``) happen inside command bodies so ``pnpgap --help`` is instant.
-The runtime commands (``index``, ``query``, ``info``) live here; the research commands
+The runtime commands (``index``, ``query``, ``info``, ``replay``) live here; the research commands
 (``synth``, ``train``, ``eval``, ``export``, ``bench``, ``demo``) live in ``pnpgap.training.cli``
 and join the same app when that package is installed.
 """
 
 from __future__ import annotations
 
+from . import replay_cmd as _replay_cmd  # noqa: F401  (registers replay)
 from . import runtime_cmds as _runtime_cmds  # noqa: F401  (registers index, query, info)
 from .app import app
 

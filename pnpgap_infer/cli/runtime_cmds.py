@@ -140,7 +140,10 @@ def index_build(
 @app.command()
 def query(
     scan: Path = typer.Argument(
-        ..., readable=False, help="The query scan (.bin, .npy, .pcd, .ply)."
+        ...,
+        readable=False,
+        help="The query scan (.bin, .npy, .pcd, .ply), or a map id: <bag>#<topic>#<index>, "
+        "<pcap>#<frame>.",
     ),
     db: Path = typer.Option(
         ..., "--db", readable=False, help="The database (index.faiss or index.json)."
@@ -153,6 +156,13 @@ def query(
     ),
     k: int = typer.Option(5, "-k", "--top-k", min=1, help="Number of matches."),
     format: str | None = typer.Option(None, "--format", help="Reader: bin, npy, pcd, ply."),
+    topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic of a bag."),
+    index: int | None = typer.Option(
+        None, "--index", min=0, help="Message (bag) or frame (pcap) index, 0-based."
+    ),
+    metadata: Path | None = typer.Option(
+        None, "--metadata", readable=False, help="Ouster sensor .json (default: beside the pcap)."
+    ),
     min_similarity: float | None = typer.Option(
         None, "--min-similarity", help="Stage 1: drop candidates below this inner product."
     ),
@@ -174,12 +184,15 @@ def query(
     Examples:
       pnpgap query scan.bin --db map/index.faiss
       pnpgap query scan.pcd --db map/index.faiss -k 10 --json
-      pnpgap query scan.npy --db map/index.faiss --model other/model.onnx
+      pnpgap query 'drive.bag#/velodyne_points#000042' --db map/index.faiss
+      pnpgap query drive.pcap --index 3 --db map/index.faiss
     """
-    from ..io import read_scan
+    from ..io.recorded import read_recorded_scan
     from ..recognizer import PlaceRecognizer
 
-    points = read_scan(scan, format)
+    points, source = read_recorded_scan(
+        scan, format=format, topic=topic, index=index, metadata=metadata
+    )
     recognizer = PlaceRecognizer(model, db, threads=threads)
     matches = recognizer.query(
         points,
@@ -187,13 +200,13 @@ def query(
         min_similarity=min_similarity,
         min_score=min_score,
         verify=verify,
-        source=str(scan),
+        source=source,
     )
     if as_json:
         _print_json([match.to_dict() for match in matches])
         return
     stages = "two stages" if recognizer.verifies and verify is not False else "stage 1 only"
-    table = Table(title=f"{scan} vs {db} ({len(recognizer)} places, {stages})")
+    table = Table(title=f"{source} vs {db} ({len(recognizer)} places, {stages})")
     columns = ("rank", "scan id", "score", "verified", "yaw (deg)", "similarity", "pose (x, y, z)")
     for column in columns:
         table.add_column(column, justify="left" if column in ("scan id",) else "right")

@@ -1,0 +1,279 @@
+"""Loop closures as a pose-graph back end reads them: relative poses, JSON, g2o and TUM files.
+
+A :class:`Closure` joins a query scan to a stored place with the query sensor's pose in the
+place sensor's frame, ``p_place = T @ p_query`` (the convention of ``Match.relative_pose``).
+Which measurement ``T`` comes from is stated per closure in ``pose_source``:
+
+- ``"registration"``: ``Match.relative_pose`` (GICP, when the database keeps points);
+- ``"yaw+odometry"``: rotation ``Rz(Match.yaw_deg)`` from Scan Context; translation from the
+  trajectory, ``inv(T_place) @ T_query``, since Scan Context measures no translation;
+- ``"yaw"``: ``Rz(yaw)`` with zero translation (no poses): the edge's information matrix then
+  gives the translation almost no weight;
+- ``"odometry"``: stage-1 databases give no yaw: the trajectory's relative pose;
+- ``"none"``: identity, neither yaw nor poses.
+
+Vertex ids in the g2o file are database rows, so closures to places of an earlier map use the
+same ids as that map's rows.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from itertools import pairwise
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .atomic import write_text_atomic
+from .index import Match
+from .poses import quaternions_of
+from .verify.registration import yaw_transform
+
+__all__ = [
+    "INFORMATION",
+    "Closure",
+    "ClosureEvaluation",
+    "evaluate_closures",
+    "g2o_text",
+    "relative_pose_of",
+    "tum_text",
+    "write_closures_g2o",
+    "write_closures_json",
+    "write_tum",
+]
+
+#: Diagonal of the 6x6 information matrix (x, y, z, roll, pitch, yaw) per ``pose_source``:
+#: registration ~0.1 m / 3 deg; Scan Context yaw ~3 deg (one 6-degree sector) with the
+#: odometry's translation at ~2 m; odometry edges ~0.1 m / 0.6 deg; unknown parts ~10 m / 60 deg.
+INFORMATION: dict[str, tuple[float, ...]] = {
+    "registration": (100.0, 100.0, 100.0, 400.0, 400.0, 400.0),
+    "yaw+odometry": (0.25, 0.25, 0.25, 400.0, 400.0, 400.0),
+    "yaw": (0.01, 0.01, 0.01, 400.0, 400.0, 400.0),
+    "odometry": (100.0, 100.0, 100.0, 10000.0, 10000.0, 10000.0),
+    "none": (0.01, 0.01, 0.01, 1.0, 1.0, 1.0),
+}
+
+
+@dataclass(frozen=True)
+class Closure:
+    """One accepted loop closure.
+
+    Attributes:
+        query_row: the database row the query scan was added as (its g2o vertex id).
+        query_id: the query scan's id (path, ``<bag>#<topic>#<index>``, pcap frame).
+        place_row: the matched place's database row.
+        place_id: the matched place's id.
+        score: ``Match.score`` in [0, 1].
+        verified: stage 2 verified the match.
+        yaw_deg: Scan Context yaw of the query relative to the place, or ``None``.
+        relative_pose: (4, 4) float64, query sensor -> place sensor (``p_place = T @ p_query``).
+        pose_source: where ``relative_pose`` comes from (module docstring).
+        stamp_s: the query's time in seconds, if known.
+    """
+
+    query_row: int
+    query_id: str
+    place_row: int
+    place_id: str
+    score: float
+    verified: bool
+    yaw_deg: float | None
+    relative_pose: npt.NDArray[np.float64] = field(compare=False)
+    pose_source: str
+    stamp_s: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (``closures.json``)."""
+        return {
+            "query_row": self.query_row,
+            "query": self.query_id,
+            "place_row": self.place_row,
+            "place": self.place_id,
+            "score": self.score,
+            "verified": self.verified,
+            "yaw_deg": self.yaw_deg,
+            "relative_pose": np.asarray(self.relative_pose).tolist(),
+            "pose_source": self.pose_source,
+            "stamp_s": self.stamp_s,
+        }
+
+
+def relative_pose_of(
+    match: Match,
+    query_pose: npt.NDArray[np.float64] | None,
+    place_pose: npt.NDArray[np.float64] | None,
+) -> tuple[npt.NDArray[np.float64], str]:
+    """The closure's ``T`` (query -> place sensor) and its source (module docstring).
+
+    Args:
+        match: the accepted match.
+        query_pose: (4, 4) world pose of the query sensor, or ``None`` (NaN entries count as
+            unknown).
+        place_pose: (4, 4) world pose of the place sensor, or ``None``.
+    """
+    if match.relative_pose is not None:
+        return np.asarray(match.relative_pose, dtype=np.float64).copy(), "registration"
+    known = (
+        query_pose is not None
+        and place_pose is not None
+        and bool(np.isfinite(query_pose).all() and np.isfinite(place_pose).all())
+    )
+    odometry = (
+        np.linalg.inv(place_pose) @ query_pose
+        if known and place_pose is not None and query_pose is not None
+        else None
+    )
+    if match.yaw_deg is not None:
+        transform = yaw_transform(match.yaw_deg)
+        if odometry is None:
+            return transform, "yaw"
+        transform[:3, 3] = odometry[:3, 3]
+        return transform, "yaw+odometry"
+    if odometry is not None:
+        return np.asarray(odometry, dtype=np.float64), "odometry"
+    return np.eye(4), "none"
+
+
+def write_closures_json(path: str | Path, closures: Sequence[Closure], **facts: Any) -> Path:
+    """Write ``{"closures": [...], **facts}`` atomically; returns the path."""
+    path = Path(path)
+    payload = {**facts, "closures": [closure.to_dict() for closure in closures]}
+    write_text_atomic(path, json.dumps(payload, indent=2, allow_nan=False) + "\n")
+    return path
+
+
+def _se3_fields(transform: npt.NDArray[np.float64]) -> str:
+    x, y, z, w = quaternions_of(np.asarray(transform)[np.newaxis, :3, :3])[0]
+    t = transform[:3, 3]
+    return f"{t[0]:.6f} {t[1]:.6f} {t[2]:.6f} {x:.9f} {y:.9f} {z:.9f} {w:.9f}"
+
+
+def _information(source: str) -> str:
+    diagonal = INFORMATION[source]
+    # g2o stores the upper triangle of the 6x6 information matrix row by row.
+    values = [diagonal[i] if i == j else 0.0 for i in range(6) for j in range(i, 6)]
+    return " ".join(f"{v:g}" for v in values)
+
+
+def g2o_text(
+    closures: Sequence[Closure],
+    poses: dict[int, npt.NDArray[np.float64]] | None = None,
+) -> str:
+    """A g2o file: ``VERTEX_SE3:QUAT`` and odometry edges for the known poses, then closures.
+
+    Args:
+        closures: the accepted closures (``EDGE_SE3:QUAT place_row query_row T``).
+        poses: database row -> (4, 4) world pose of the scans with a known pose; consecutive
+            rows get an odometry edge, so the file is a whole pose graph.
+    """
+    lines: list[str] = []
+    table = poses or {}
+    known = sorted(row for row, pose in table.items() if np.isfinite(pose).all())
+    for row in known:
+        lines.append(f"VERTEX_SE3:QUAT {row} {_se3_fields(table[row])}")
+    for a, b in pairwise(known):
+        if b == a + 1:
+            step = np.linalg.inv(table[a]) @ table[b]
+            lines.append(f"EDGE_SE3:QUAT {a} {b} {_se3_fields(step)} {_information('odometry')}")
+    for closure in closures:
+        lines.append(
+            f"EDGE_SE3:QUAT {closure.place_row} {closure.query_row} "
+            f"{_se3_fields(closure.relative_pose)} {_information(closure.pose_source)}"
+        )
+    return "\n".join(lines) + ("\n" if lines else "")
+
+
+def write_closures_g2o(
+    path: str | Path,
+    closures: Sequence[Closure],
+    poses: dict[int, npt.NDArray[np.float64]] | None = None,
+) -> Path:
+    """Write :func:`g2o_text` atomically; returns the path."""
+    path = Path(path)
+    write_text_atomic(path, g2o_text(closures, poses))
+    return path
+
+
+def tum_text(stamps_s: Sequence[float], poses: Sequence[npt.NDArray[np.float64]]) -> str:
+    """TUM lines ``t x y z qx qy qz qw`` for the poses that are known (NaN ones are left out)."""
+    lines = []
+    for stamp, pose in zip(stamps_s, poses, strict=True):
+        if np.isfinite(pose).all() and math.isfinite(stamp):
+            lines.append(f"{stamp:.9f} {_se3_fields(pose)}")
+    return "\n".join(lines) + ("\n" if lines else "")
+
+
+def write_tum(
+    path: str | Path, stamps_s: Sequence[float], poses: Sequence[npt.NDArray[np.float64]]
+) -> Path:
+    """Write :func:`tum_text` atomically (``# t x y z qx qy qz qw`` header); returns the path."""
+    path = Path(path)
+    write_text_atomic(path, "# t x y z qx qy qz qw\n" + tum_text(stamps_s, poses))
+    return path
+
+
+@dataclass(frozen=True)
+class ClosureEvaluation:
+    """Precision and recall of accepted closures against ground-truth positions.
+
+    Attributes:
+        accepted: closures accepted.
+        true_positives: accepted closures whose place lies within ``revisit_m`` of the query.
+        revisits: queries that had a stored place within ``revisit_m`` they could match.
+        precision: ``true_positives / accepted`` (1.0 with nothing accepted).
+        recall: ``true_positives / revisits`` (0.0 without revisits).
+        revisit_m: the ground-truth distance of a revisit.
+    """
+
+    accepted: int
+    true_positives: int
+    revisits: int
+    precision: float
+    recall: float
+    revisit_m: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return {
+            "accepted": self.accepted,
+            "true_positives": self.true_positives,
+            "revisits": self.revisits,
+            "precision": self.precision,
+            "recall": self.recall,
+            "revisit_m": self.revisit_m,
+        }
+
+
+def evaluate_closures(
+    closures: Sequence[Closure],
+    positions: dict[int, npt.NDArray[np.float64]],
+    revisits: int,
+    revisit_m: float,
+) -> ClosureEvaluation:
+    """Score closures by ground truth: true when the place lies within ``revisit_m``.
+
+    Args:
+        closures: accepted closures.
+        positions: database row -> ground-truth (3,) position.
+        revisits: queries that had a true revisit available (the recall's denominator).
+        revisit_m: distance in metres under which a place is the same place.
+    """
+    true = 0
+    for closure in closures:
+        a, b = positions.get(closure.query_row), positions.get(closure.place_row)
+        if a is not None and b is not None and float(np.linalg.norm(a - b)) <= revisit_m:
+            true += 1
+    accepted = len(closures)
+    return ClosureEvaluation(
+        accepted=accepted,
+        true_positives=true,
+        revisits=revisits,
+        precision=true / accepted if accepted else 1.0,
+        recall=true / revisits if revisits else 0.0,
+        revisit_m=revisit_m,
+    )

@@ -1,0 +1,155 @@
+"""ClosureDetector: the robot loop for one sensor (query with the gate, then add), as a class.
+
+``pnpgap replay`` and the ROS nodes drive the same object, one scan at a time::
+
+    detector = ClosureDetector(PlaceRecognizer())
+    for points, stamp_s, pose in scans:           # pose: (4, 4) world pose or None
+        closure = detector.process(points, stamp_s=stamp_s, pose=pose)
+        if closure is not None:
+            ...  # closure.place_row, closure.relative_pose (query -> place sensor)
+
+The place database stores positions only, so the detector keeps each scan's full SE(3) pose
+itself (``poses``, database row -> 4x4) to compose relative poses and to write the TUM and g2o
+files. Places of a map loaded from disk have their stored position and an unknown orientation,
+taken as identity when a closure to them is composed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from .closures import Closure, relative_pose_of
+from .gate import LoopClosureGate
+from .recognizer import PlaceRecognizer
+
+__all__ = ["DEFAULT_EXCLUDE_RECENT", "ClosureDetector"]
+
+logger = logging.getLogger(__name__)
+
+#: Places added in the last N scans are not loop closures (at 10 Hz, the last 3 s).
+DEFAULT_EXCLUDE_RECENT = 30
+
+
+class ClosureDetector:
+    """Query each scan against the map with a :class:`LoopClosureGate`, then add it.
+
+    Attributes:
+        recognizer: the model and place database.
+        gate: the loop-closure gate (default: the model's measured one).
+        closures: every accepted closure so far, in order.
+        poses: database row -> (4, 4) world pose of the scans processed with a pose.
+        stamps_s: database row -> time in seconds of the scans processed with one.
+        latencies_ms: per processed scan, the time of query + gate + add.
+    """
+
+    def __init__(
+        self,
+        recognizer: PlaceRecognizer,
+        gate: LoopClosureGate | None = None,
+        *,
+        exclude_recent: int = DEFAULT_EXCLUDE_RECENT,
+    ) -> None:
+        if exclude_recent < 0:
+            raise ValueError(f"exclude_recent must be >= 0, got {exclude_recent}")
+        self.recognizer = recognizer
+        self.gate = gate if gate is not None else LoopClosureGate.from_model(recognizer.model)
+        self.exclude_recent = exclude_recent
+        self.closures: list[Closure] = []
+        self.poses: dict[int, npt.NDArray[np.float64]] = {}
+        self.stamps_s: dict[int, float] = {}
+        self.latencies_ms: list[float] = []
+
+    def process(
+        self,
+        points: npt.ArrayLike,
+        *,
+        scan_id: str | None = None,
+        stamp_s: float | None = None,
+        pose: npt.ArrayLike | None = None,
+    ) -> Closure | None:
+        """Query one raw scan, gate the answer, add the scan; returns the accepted closure.
+
+        Args:
+            points: (N, 3+) scan in its sensor frame.
+            scan_id: the scan's id (default its database row).
+            stamp_s: the scan's time in seconds.
+            pose: the sensor's (4, 4) world pose, or ``None`` when unknown.
+
+        Raises:
+            ScanFormatError, EmptyScanError: a bad scan (nothing is added).
+            ValueError: a duplicate ``scan_id`` or a pose that is not 4x4.
+        """
+        started = time.perf_counter()
+        matrix = _pose_matrix(pose)
+        source = scan_id or f"scan {len(self.recognizer)}"
+        matches = self.recognizer.query(
+            points, k=1, exclude_recent=self.exclude_recent, source=source
+        )
+        accepted = self.gate.update(matches, pose=matrix)
+        row = self.recognizer.add(points, pose=matrix, timestamp=stamp_s, scan_id=scan_id)
+        if matrix is not None:
+            self.poses[row] = matrix
+        if stamp_s is not None:
+            self.stamps_s[row] = float(stamp_s)
+        closure = None
+        if accepted is not None:
+            transform, pose_source = relative_pose_of(
+                accepted, matrix, self.place_pose(accepted.row)
+            )
+            closure = Closure(
+                query_row=row,
+                query_id=scan_id or str(row),
+                place_row=accepted.row,
+                place_id=accepted.scan_id,
+                score=accepted.score,
+                verified=accepted.verified,
+                yaw_deg=accepted.yaw_deg,
+                relative_pose=transform,
+                pose_source=pose_source,
+                stamp_s=stamp_s,
+            )
+            self.closures.append(closure)
+            logger.debug(
+                "closure %s -> %s (%.3f)", closure.query_id, closure.place_id, closure.score
+            )
+        self.latencies_ms.append((time.perf_counter() - started) * 1e3)
+        return closure
+
+    def place_pose(self, row: int) -> npt.NDArray[np.float64] | None:
+        """(4, 4) world pose of a place: this run's full pose, else its stored position."""
+        known = self.poses.get(row)
+        if known is not None:
+            return known
+        stored = self.recognizer.database.match_at(row, 1.0).pose
+        if stored is None or not np.isfinite(stored).all():
+            return None
+        matrix = np.eye(4)
+        matrix[:3, 3] = stored
+        return matrix
+
+    def save(self, path: str | Path) -> Path:
+        """Save the place database (``map/index.faiss``); returns the manifest path."""
+        return self.recognizer.save(path)
+
+    def load(self, path: str | Path) -> None:
+        """Replace the map with a saved one; the gate's streak and this run's poses reset."""
+        self.recognizer.load(path)
+        self.gate.reset()
+        self.poses.clear()
+        self.stamps_s.clear()
+
+
+def _pose_matrix(pose: npt.ArrayLike | None) -> npt.NDArray[np.float64] | None:
+    if pose is None:
+        return None
+    matrix = np.asarray(pose, dtype=np.float64)
+    if matrix.shape == (3, 4):
+        matrix = np.vstack([matrix, [0.0, 0.0, 0.0, 1.0]])
+    if matrix.shape != (4, 4):
+        raise ValueError(f"pose must be a 4x4 or 3x4 matrix, got shape {matrix.shape}")
+    return matrix if np.isfinite(matrix).all() else None

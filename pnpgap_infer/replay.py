@@ -1,0 +1,418 @@
+"""Replay a recording through the robot loop: ``pnpgap replay``.
+
+A recording is a folder of scan files (or a glob), a ROS1 bag, a ROS2 bag (folder, ``.db3``
+or ``.mcap``) or an Ouster ``.pcap``. Every scan is read, described, queried against the map
+with the loop-closure gate and added (:class:`~pnpgap_infer.detector.ClosureDetector`); the
+accepted closures are written for a pose-graph back end:
+
+- ``closures.json``: query, place, score, relative pose (and where the pose comes from);
+- ``closures.g2o``: ``VERTEX_SE3:QUAT`` and odometry ``EDGE_SE3:QUAT`` lines for the known
+  poses, then one ``EDGE_SE3:QUAT`` per closure (vertex ids are database rows);
+- ``trajectory.tum``: the scans' poses, when poses are known;
+- ``closures.png``: the trajectory with the accepted closures (needs the ``[plot]`` extra).
+
+Poses come from a pose file (``x y z`` or KITTI 3x4 lines, one per scan, or a TUM trajectory
+interpolated at the scan stamps) or from a bag's odometry topic, interpolated likewise. They
+are kept as full SE(3) in the replay (the database itself stores positions).
+"""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from .atomic import atomic_path
+from .closures import (
+    Closure,
+    ClosureEvaluation,
+    evaluate_closures,
+    write_closures_g2o,
+    write_closures_json,
+    write_tum,
+)
+from .detector import DEFAULT_EXCLUDE_RECENT, ClosureDetector
+from .errors import DatasetError, ScanFormatError
+from .gate import GateConfig, LoopClosureGate
+from .index import manifest_path_for
+from .io import is_bag
+from .io.ouster import count_pcap_frames, is_pcap, iter_pcap_frames
+from .io.sources import ScanItem, count_scans, expand_sources, iter_scans
+from .poses import Poses, read_poses
+from .progress import track
+from .recognizer import PlaceRecognizer
+
+__all__ = ["ODOMETRY_TOLERANCE_S", "ReplaySummary", "database_path", "replay"]
+
+logger = logging.getLogger(__name__)
+
+#: A scan may lie this far outside a timestamped trajectory (drivers start topics apart).
+ODOMETRY_TOLERANCE_S = 0.2
+
+
+@dataclass(frozen=True)
+class ReplaySummary:
+    """What a replay did.
+
+    Attributes:
+        recording: the replayed recording.
+        database: the map's manifest (``index.json``) after the replay.
+        scans: scans processed (added to the map).
+        skipped: scans that failed and were skipped (``skip_bad``).
+        closures: the accepted closures.
+        seconds: wall time of the loop.
+        latency_ms_mean, latency_ms_p95: per-scan query + gate + add time.
+        files: output name -> path (``closures.json``, ``closures.g2o``...).
+        evaluation: precision/recall against ground truth (``evaluate``), else ``None``.
+        notes: one line each for outputs that were left out, and why.
+    """
+
+    recording: Path
+    database: Path
+    scans: int
+    skipped: int
+    closures: list[Closure]
+    seconds: float
+    latency_ms_mean: float
+    latency_ms_p95: float
+    files: dict[str, Path] = field(default_factory=dict)
+    evaluation: ClosureEvaluation | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def rate_hz(self) -> float:
+        """Scans processed per second of wall time."""
+        return self.scans / self.seconds if self.seconds > 0 else 0.0
+
+
+def database_path(db: str | Path) -> Path:
+    """``map/`` (a folder, or a name without suffix) -> ``map/index.faiss``; files unchanged."""
+    path = Path(db)
+    if path.is_dir() or not path.suffix:
+        return path / "index.faiss"
+    return path
+
+
+def _open_recording(
+    recording: Path, topic: str | None, metadata: str | Path | None
+) -> tuple[int, Iterator[ScanItem]]:
+    if is_pcap(recording):
+        return count_pcap_frames(recording, metadata), _pcap_items(recording, metadata)
+    paths = expand_sources([recording])
+    return count_scans(paths, topic=topic), iter_scans(paths, topic=topic)
+
+
+def _pcap_items(path: Path, metadata: str | Path | None) -> Iterator[ScanItem]:
+    resolved = path.resolve().as_posix()
+    for frame in iter_pcap_frames(path, metadata):
+        yield ScanItem(
+            scan_id=f"{resolved}#{frame.index:06d}",
+            timestamp=frame.stamp_ns / 1e9 if frame.stamp_ns else None,
+            load=_constant(frame.points),
+        )
+
+
+def _constant(points: npt.NDArray[np.float32]) -> Callable[[], npt.NDArray[np.float32]]:
+    return lambda: points
+
+
+class _Trajectory:
+    """Assigns each scan its (4, 4) pose from a pose file or an odometry trajectory."""
+
+    def __init__(self, poses: Poses, source: str, total: int, *, by_line: bool) -> None:
+        if by_line and poses.format != "tum" and len(poses) != total:
+            raise DatasetError(
+                f"{source}: {len(poses)} poses, but the recording holds {total} scans; expected "
+                "one line per scan, in order (or a TUM trajectory with timestamps)"
+            )
+        self.poses, self.source, self.matrices = poses, source, poses.matrices()
+
+    def pose(self, number: int, item: ScanItem) -> npt.NDArray[np.float64]:
+        if self.poses.timestamps is not None and item.timestamp is not None:
+            matrices = self.poses.se3_at(
+                [item.timestamp],
+                tolerance_s=ODOMETRY_TOLERANCE_S,
+                source=f"{self.source} (scan {item.scan_id})",
+            )
+            return np.asarray(matrices[0], dtype=np.float64)
+        if number >= len(self.matrices):
+            raise DatasetError(
+                f"{self.source}: {len(self.matrices)} poses do not cover scan {number} "
+                f"({item.scan_id}); expected one pose per scan"
+            )
+        return np.asarray(self.matrices[number], dtype=np.float64)
+
+
+def _trajectory(
+    poses: str | Path | None,
+    odom_topic: str | None,
+    recording: Path,
+    total: int,
+) -> _Trajectory | None:
+    if poses is not None and odom_topic is not None:
+        raise ValueError("give either poses or odom_topic, not both")
+    if poses is not None:
+        return _Trajectory(read_poses(poses), str(poses), total, by_line=True)
+    if odom_topic is not None:
+        if not is_bag(recording):
+            raise DatasetError(
+                f"{recording}: --odom-topic {odom_topic!r} needs a bag; this recording is not one"
+            )
+        from .io.odometry import read_bag_trajectory
+
+        trajectory = read_bag_trajectory(recording, odom_topic)
+        return _Trajectory(trajectory, f"{recording}:{odom_topic}", total, by_line=False)
+    return None
+
+
+def _open_map(
+    db_path: Path, model: str | Path | None, append: bool, threads: int | None
+) -> PlaceRecognizer:
+    manifest = manifest_path_for(db_path)
+    if not manifest.exists():
+        return PlaceRecognizer(model, threads=threads)
+    if not append:
+        raise FileExistsError(
+            f"{db_path}: a map is already there ({manifest}); pass --append to replay into it "
+            "(its places become loop-closure candidates) or choose another --db"
+        )
+    return PlaceRecognizer(model, db_path, threads=threads)
+
+
+def replay(
+    recording: str | Path,
+    db: str | Path,
+    *,
+    model: str | Path | None = None,
+    poses: str | Path | None = None,
+    odom_topic: str | None = None,
+    topic: str | None = None,
+    metadata: str | Path | None = None,
+    out_dir: str | Path | None = None,
+    gate: GateConfig | None = None,
+    gate_overrides: dict[str, float | int] | None = None,
+    exclude_recent: int = DEFAULT_EXCLUDE_RECENT,
+    evaluate: bool = False,
+    ground_truth: str | Path | None = None,
+    revisit_m: float = 5.0,
+    append: bool = False,
+    skip_bad: bool = False,
+    plot: bool = True,
+    show_progress: bool = False,
+    threads: int | None = None,
+    on_closure: Callable[[Closure], None] | None = None,
+) -> ReplaySummary:
+    """Run the robot loop over a recording and write the closures for a pose graph.
+
+    Args:
+        recording: a scan folder or glob, a bag (ROS1 ``.bag``, ROS2 folder, ``.db3``,
+            ``.mcap``) or an Ouster ``.pcap``.
+        db: the map (``map/`` or ``map/index.faiss``), saved at the end.
+        model: the ONNX model (default: the map's own, or the shipped one).
+        poses: a pose file (``x y z`` / KITTI lines per scan, or TUM by stamp).
+        odom_topic: a bag's ``nav_msgs/Odometry`` (or pose) topic, interpolated to scan stamps.
+        topic: the bag's PointCloud2 topic (default: the only one).
+        metadata: an Ouster pcap's sensor ``.json`` (default: beside the pcap).
+        out_dir: where the outputs go (default: the map's folder).
+        gate: the gate thresholds (default: the model's measured ones).
+        gate_overrides: :class:`GateConfig` fields replacing those of ``gate`` (or of the
+            model's measured gate), e.g. ``{"min_score": 0.8}``.
+        exclude_recent: places added in the last N scans are not candidates.
+        evaluate: compute precision/recall against ``ground_truth`` (default: the poses).
+        ground_truth: a pose file of true positions, read like ``poses``.
+        revisit_m: ground-truth distance under which a closure is true.
+        append: replay into an existing map (a scan id it already holds gets an
+            ``@replay<k>`` suffix, so a route can be replayed again).
+        skip_bad: log and skip scans that fail to read or describe.
+        plot: write ``closures.png`` when matplotlib is installed and poses are known.
+        show_progress: draw a progress bar on stderr.
+        threads: onnxruntime intra-op threads.
+        on_closure: called with each accepted closure as it happens.
+
+    Returns:
+        A :class:`ReplaySummary`.
+
+    Raises:
+        ScanFormatError: unreadable recording, unknown topic (the PointCloud2 topics are
+            listed), a pcap without metadata, or a bad scan (unless ``skip_bad``).
+        DatasetError: poses that do not cover the scans, an empty or unknown odometry topic.
+        FileExistsError: the map exists and ``append`` is False.
+    """
+    recording = Path(recording)
+    if not recording.exists() and not set("*?[") & set(str(recording)):
+        raise ScanFormatError(f"{recording}: no such recording (folder, bag or pcap)")
+    if evaluate and ground_truth is None and poses is None and odom_topic is None:
+        raise DatasetError(
+            f"{recording}: --eval needs ground truth: --ground-truth FILE, --poses or --odom-topic"
+        )
+    db_path = database_path(db)
+    out = Path(out_dir) if out_dir is not None else db_path.parent
+    total, items = _open_recording(recording, topic, metadata)
+    trajectory = _trajectory(poses, odom_topic, recording, total)
+    truth = (
+        _Trajectory(read_poses(ground_truth), str(ground_truth), total, by_line=True)
+        if ground_truth is not None
+        else trajectory
+    )
+    recognizer = _open_map(db_path, model, append, threads)
+    chosen = gate if gate is not None else LoopClosureGate.from_model(recognizer.model).config
+    if gate_overrides:
+        unknown = sorted(set(gate_overrides) - set(GateConfig.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"unknown gate setting(s) {unknown}")
+        chosen = GateConfig(**{**chosen.to_dict(), **gate_overrides})
+    detector = ClosureDetector(recognizer, LoopClosureGate(chosen), exclude_recent=exclude_recent)
+    truth_rows: dict[int, npt.NDArray[np.float64]] = {}
+    revisits = skipped = 0
+    started = time.perf_counter()
+    number = -1
+    for item in track(items, description="replaying", total=total, show_progress=show_progress):
+        number += item.span
+        pose = trajectory.pose(number, item) if trajectory is not None else None
+        true_position = truth.pose(number, item)[:3, 3] if evaluate and truth else None
+        try:
+            points = item.load()
+            row_before = len(recognizer)
+            closure = detector.process(
+                points,
+                scan_id=_unique_id(recognizer, item.scan_id),
+                stamp_s=item.timestamp,
+                pose=pose,
+            )
+        except ScanFormatError as err:
+            if not skip_bad:
+                raise
+            logger.warning("skipping %s: %s", item.scan_id, err)
+            skipped += 1
+            continue
+        if true_position is not None:
+            revisits += _has_revisit(
+                truth_rows, row_before - exclude_recent, true_position, revisit_m
+            )
+            truth_rows[row_before] = true_position
+        if closure is not None and on_closure is not None:
+            on_closure(closure)
+    seconds = time.perf_counter() - started
+    manifest = recognizer.save(db_path)
+    latencies = detector.latencies_ms
+    evaluation = (
+        evaluate_closures(detector.closures, truth_rows, revisits, revisit_m) if evaluate else None
+    )
+    files, notes = _write_outputs(out, recording, manifest, detector, evaluation, plot)
+    return ReplaySummary(
+        recording=recording,
+        database=manifest,
+        scans=len(latencies),
+        skipped=skipped,
+        closures=list(detector.closures),
+        seconds=seconds,
+        latency_ms_mean=statistics.fmean(latencies) if latencies else 0.0,
+        latency_ms_p95=float(np.percentile(latencies, 95)) if latencies else 0.0,
+        files=files,
+        evaluation=evaluation,
+        notes=notes,
+    )
+
+
+def _unique_id(recognizer: PlaceRecognizer, scan_id: str) -> str:
+    """``scan_id``, or ``scan_id@replay<k>`` when a map replayed into already holds it."""
+    database = recognizer.database
+    if scan_id not in database:
+        return scan_id
+    k = 2
+    while f"{scan_id}@replay{k}" in database:
+        k += 1
+    return f"{scan_id}@replay{k}"
+
+
+def _has_revisit(
+    truth_rows: dict[int, npt.NDArray[np.float64]],
+    eligible_below: int,
+    position: npt.NDArray[np.float64],
+    revisit_m: float,
+) -> bool:
+    """Whether a place the query may match (row < ``eligible_below``) lies within reach."""
+    rows = [truth_rows[r] for r in truth_rows if r < eligible_below]
+    if not rows:
+        return False
+    return bool((np.linalg.norm(np.stack(rows) - position, axis=1) <= revisit_m).any())
+
+
+def _write_outputs(
+    out: Path,
+    recording: Path,
+    manifest: Path,
+    detector: ClosureDetector,
+    evaluation: ClosureEvaluation | None,
+    plot: bool,
+) -> tuple[dict[str, Path], list[str]]:
+    files: dict[str, Path] = {}
+    notes: list[str] = []
+    closures = detector.closures
+    facts = {
+        "recording": str(recording),
+        "database": str(manifest),
+        "scans": len(detector.latencies_ms),
+        "convention": "relative_pose maps query sensor to place sensor: p_place = T @ p_query",
+        "evaluation": evaluation.to_dict() if evaluation is not None else None,
+    }
+    files["closures.json"] = write_closures_json(out / "closures.json", closures, **facts)
+    files["closures.g2o"] = write_closures_g2o(out / "closures.g2o", closures, detector.poses)
+    if detector.poses:
+        rows = sorted(detector.poses)
+        stamps = [detector.stamps_s.get(row, float(row)) for row in rows]
+        files["trajectory.tum"] = write_tum(
+            out / "trajectory.tum", stamps, [detector.poses[row] for row in rows]
+        )
+        if not any(row in detector.stamps_s for row in rows):
+            notes.append("trajectory.tum: the scans have no stamps; times are database rows")
+    else:
+        notes.append("trajectory.tum and closures.png skipped: no poses (--poses/--odom-topic)")
+    if plot and detector.poses:
+        try:
+            files["closures.png"] = _plot(out / "closures.png", detector)
+        except ImportError:
+            notes.append("closures.png skipped: matplotlib missing (pip install 'pnpgap[plot]')")
+    return files, notes
+
+
+def _plot(path: Path, detector: ClosureDetector) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted(detector.poses)
+    xy = np.stack([detector.poses[row][:2, 3] for row in rows])
+    figure, axes = plt.subplots(figsize=(6, 6))
+    try:
+        axes.plot(xy[:, 0], xy[:, 1], "-", color="0.4", linewidth=1, label="trajectory")
+        for index, closure in enumerate(detector.closures):
+            place = detector.place_pose(closure.place_row)
+            query = detector.poses.get(closure.query_row)
+            if place is None or query is None:
+                continue
+            axes.plot(
+                [query[0, 3], place[0, 3]],
+                [query[1, 3], place[1, 3]],
+                "-",
+                color="tab:red",
+                linewidth=1.5,
+                label="accepted closure" if index == 0 else None,
+            )
+        axes.set_aspect("equal", adjustable="datalim")
+        axes.set_xlabel("x (m)")
+        axes.set_ylabel("y (m)")
+        axes.set_title(f"{len(detector.closures)} loop closures")
+        axes.legend(loc="best")
+        with atomic_path(path, suffix=".png") as temp:
+            figure.savefig(temp, dpi=120)
+    finally:
+        plt.close(figure)
+    return path

@@ -1,0 +1,209 @@
+"""RosClosureCore: PointCloud2 and odometry messages in, loop closures out, with no ROS import.
+
+The rospy and rclpy nodes are thin shells around this class; tests drive it directly with
+message-like objects (anything with the fields of ``sensor_msgs/PointCloud2`` and
+``nav_msgs/Odometry``, as rosbags, rospy and rclpy all produce). Odometry is buffered and
+interpolated (positions linearly, rotations by slerp) to each cloud's header stamp, so the
+closure's relative pose and the gate's odometry prior use the pose at the scan time.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from ..closures import INFORMATION, Closure
+from ..detector import ClosureDetector
+from ..io.rosbag import decode_pointcloud2
+from ..poses import quaternions_of, rotations_of, trajectory_from_samples
+
+__all__ = ["ClosureOutput", "RosClosureCore", "stamp_seconds"]
+
+logger = logging.getLogger(__name__)
+
+
+def stamp_seconds(stamp: Any) -> float:
+    """Seconds of a ROS time: ``sec``/``nanosec`` (ROS 2, rosbags) or ``secs``/``nsecs`` (rospy)."""
+    if hasattr(stamp, "nanosec"):
+        return int(stamp.sec) + int(stamp.nanosec) * 1e-9
+    if hasattr(stamp, "nsecs"):
+        return int(stamp.secs) + int(stamp.nsecs) * 1e-9
+    raise TypeError(f"not a ROS time: {type(stamp).__name__} (expected sec/nanosec or secs/nsecs)")
+
+
+def _stamp_ns(stamp: Any) -> int:
+    if hasattr(stamp, "nanosec"):
+        return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return int(stamp.secs) * 1_000_000_000 + int(stamp.nsecs)
+
+
+@dataclass(frozen=True)
+class ClosureOutput:
+    """One closure ready to publish.
+
+    Attributes:
+        closure: the accepted closure (ids, rows, score, relative pose).
+        stamp_s: the query cloud's stamp.
+        frame_id: the query cloud's frame.
+        position: (x, y, z) of the relative pose (query sensor in the place sensor's frame).
+        orientation_xyzw: its rotation as a quaternion (ROS order).
+        covariance: 36 row-major values (x, y, z, roll, pitch, yaw), the inverse of the
+            closure's g2o information matrix.
+        query_position, place_position: world positions for markers, ``None`` when unknown.
+    """
+
+    closure: Closure
+    stamp_s: float
+    frame_id: str
+    position: tuple[float, float, float]
+    orientation_xyzw: tuple[float, float, float, float]
+    covariance: tuple[float, ...]
+    query_position: tuple[float, float, float] | None
+    place_position: tuple[float, float, float] | None
+
+    def ids_json(self) -> str:
+        """The closure's ids, rows, score and source as one JSON line (a ``std_msgs/String``)."""
+        c = self.closure
+        return json.dumps(
+            {
+                "query": c.query_id,
+                "place": c.place_id,
+                "query_row": c.query_row,
+                "place_row": c.place_row,
+                "score": c.score,
+                "verified": c.verified,
+                "pose_source": c.pose_source,
+            }
+        )
+
+
+class RosClosureCore:
+    """Feed clouds and odometry in arrival order; each cloud may yield a :class:`ClosureOutput`.
+
+    Args:
+        detector: the loop (model, map, gate).
+        odometry_window: odometry messages kept for interpolation.
+        tolerance_s: a cloud this far outside the buffered odometry still takes its end pose;
+            farther, its pose is unknown (the closure then has no odometry part).
+    """
+
+    def __init__(
+        self, detector: ClosureDetector, *, odometry_window: int = 2000, tolerance_s: float = 0.2
+    ) -> None:
+        if odometry_window < 2 or tolerance_s < 0:
+            raise ValueError(
+                f"odometry_window must be >= 2 and tolerance_s >= 0, got {odometry_window}, "
+                f"{tolerance_s}"
+            )
+        self.detector = detector
+        self.odometry_window = odometry_window
+        self.tolerance_s = tolerance_s
+        self._times: list[float] = []
+        self._samples: list[tuple[list[float], list[float]]] = []
+        self.clouds = 0
+        self.skipped = 0
+
+    def on_odometry(self, msg: Any) -> None:
+        """Buffer a ``nav_msgs/Odometry`` or ``geometry_msgs/PoseStamped`` message."""
+        pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
+        p, q = pose.position, pose.orientation
+        stamp = stamp_seconds(msg.header.stamp)
+        where = bisect.bisect_right(self._times, stamp)
+        self._times.insert(where, stamp)
+        self._samples.insert(
+            where,
+            (
+                [float(p.x), float(p.y), float(p.z)],
+                [float(q.x), float(q.y), float(q.z), float(q.w)],
+            ),
+        )
+        del self._times[: -self.odometry_window]
+        del self._samples[: -self.odometry_window]
+
+    def pose_at(self, stamp_s: float) -> npt.NDArray[np.float64] | None:
+        """(4, 4) interpolated odometry pose at ``stamp_s``, or ``None`` when not covered."""
+        times = self._times
+        if not times or stamp_s < times[0] - self.tolerance_s:
+            return None
+        if stamp_s > times[-1] + self.tolerance_s:
+            return None
+        if len(times) == 1:
+            position, quat = self._samples[0]
+            matrix = np.eye(4)
+            matrix[:3, :3] = rotations_of([quat])[0]
+            matrix[:3, 3] = position
+            return matrix
+        upper = min(max(bisect.bisect_right(times, stamp_s), 1), len(times) - 1)
+        pair = [upper - 1, upper]
+        trajectory = trajectory_from_samples(
+            [times[i] for i in pair],
+            [self._samples[i][0] for i in pair],
+            [self._samples[i][1] for i in pair],
+            source="odometry",
+        )
+        if len(trajectory) == 1:
+            return np.asarray(trajectory.matrices()[0], dtype=np.float64)
+        clamped = min(max(stamp_s, times[pair[0]]), times[pair[1]])
+        return np.asarray(trajectory.se3_at([clamped])[0], dtype=np.float64)
+
+    def on_cloud(self, msg: Any) -> ClosureOutput | None:
+        """Decode a ``sensor_msgs/PointCloud2``, run the loop on it, return the closure if any.
+
+        A cloud that cannot be decoded or has too few points is logged and skipped (a node
+        must not die on one bad message).
+        """
+        from ..errors import ScanFormatError
+
+        stamp_ns = _stamp_ns(msg.header.stamp)
+        stamp_s = stamp_ns * 1e-9
+        frame_id = str(getattr(msg.header, "frame_id", "") or "cloud")
+        scan_id = f"{frame_id}@{stamp_ns}"
+        pose = self.pose_at(stamp_s)
+        self.clouds += 1
+        try:
+            points = decode_pointcloud2(msg, source=scan_id)
+            closure = self.detector.process(points, scan_id=scan_id, stamp_s=stamp_s, pose=pose)
+        except ScanFormatError as err:
+            logger.warning("skipping cloud %s: %s", scan_id, err)
+            self.skipped += 1
+            return None
+        if closure is None:
+            return None
+        return self._output(closure, stamp_s, frame_id)
+
+    def _output(self, closure: Closure, stamp_s: float, frame_id: str) -> ClosureOutput:
+        transform = closure.relative_pose
+        quat = quaternions_of(transform[np.newaxis, :3, :3])[0]
+        variance = [1.0 / v for v in INFORMATION[closure.pose_source]]
+        covariance = tuple(variance[i] if i == j else 0.0 for i in range(6) for j in range(6))
+        query = self.detector.poses.get(closure.query_row)
+        place = self.detector.place_pose(closure.place_row)
+        return ClosureOutput(
+            closure=closure,
+            stamp_s=stamp_s,
+            frame_id=frame_id,
+            position=_triple(transform[:3, 3]),
+            orientation_xyzw=(float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])),
+            covariance=covariance,
+            query_position=None if query is None else _triple(query[:3, 3]),
+            place_position=None if place is None else _triple(place[:3, 3]),
+        )
+
+    def save(self, path: str | Path) -> Path:
+        """Save the map (the node's save service)."""
+        return self.detector.save(path)
+
+    def load(self, path: str | Path) -> None:
+        """Replace the map with a saved one (the node's load service)."""
+        self.detector.load(path)
+
+
+def _triple(values: npt.NDArray[np.float64]) -> tuple[float, float, float]:
+    return (float(values[0]), float(values[1]), float(values[2]))

@@ -1,0 +1,138 @@
+"""ROS 1 node (rospy): ``PointCloud2`` + odometry in, loop closures out. A thin shell.
+
+Topics (relative names, remap them): subscribes ``points`` (sensor_msgs/PointCloud2) and
+``odom`` (nav_msgs/Odometry); publishes ``~closure`` (geometry_msgs/PoseWithCovarianceStamped:
+the query sensor's pose in the place sensor's frame, stamped with the query cloud),
+``~closure_ids`` (std_msgs/String, one JSON line per closure: ids, rows, score) and
+``~markers`` (visualization_msgs/MarkerArray: a line per closure between the two positions).
+Services ``~save`` and ``~load`` (std_srvs/Trigger) save the map to / reload it from ``~db``.
+
+Parameters: ``~db`` (map path, required), ``~model`` (ONNX, default the map's or the shipped
+one), ``~exclude_recent`` (30), ``~map_frame`` (frame of the markers, ``odom``), ``~threads``.
+
+Run: ``python -m pnpgap_infer.ros.ros1_node _db:=/maps/farm`` (or the launch file beside
+this module). The loop itself is :class:`~pnpgap_infer.ros.core.RosClosureCore`.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+from typing import Any
+
+from ..detector import DEFAULT_EXCLUDE_RECENT, ClosureDetector
+from ..recognizer import PlaceRecognizer
+from ..replay import database_path
+from .core import ClosureOutput, RosClosureCore
+
+__all__ = ["main"]
+
+
+def _open(db: Path, model: str | None, threads: int | None) -> PlaceRecognizer:
+    from ..index import manifest_path_for
+
+    if manifest_path_for(db).exists():
+        return PlaceRecognizer(model or None, db, threads=threads)
+    return PlaceRecognizer(model or None, threads=threads)
+
+
+def main() -> None:
+    """Start the node and spin until shutdown (the map is saved on shutdown)."""
+    try:
+        import rospy
+        from geometry_msgs.msg import Point, PoseWithCovarianceStamped
+        from nav_msgs.msg import Odometry
+        from sensor_msgs.msg import PointCloud2
+        from std_msgs.msg import ColorRGBA, String
+        from std_srvs.srv import Trigger, TriggerResponse
+        from visualization_msgs.msg import Marker, MarkerArray
+    except ImportError as err:
+        raise ImportError(
+            "the ROS 1 node needs rospy and the message packages (Debian: apt-get install "
+            "python3-rospy python3-sensor-msgs python3-nav-msgs python3-geometry-msgs "
+            "python3-visualization-msgs python3-std-srvs ros-core)"
+        ) from err
+
+    rospy.init_node("pnpgap")
+    db_param = rospy.get_param("~db", "")
+    if not db_param:
+        rospy.logfatal("pnpgap: the ~db parameter (map path) is required")
+        raise SystemExit(2)
+    db = database_path(db_param)
+    threads = rospy.get_param("~threads", 0) or None
+    recognizer = _open(db, rospy.get_param("~model", ""), threads)
+    detector = ClosureDetector(
+        recognizer, exclude_recent=int(rospy.get_param("~exclude_recent", DEFAULT_EXCLUDE_RECENT))
+    )
+    core = RosClosureCore(detector)
+    map_frame = str(rospy.get_param("~map_frame", "odom"))
+    lock = threading.Lock()
+    closure_pub = rospy.Publisher("~closure", PoseWithCovarianceStamped, queue_size=10)
+    ids_pub = rospy.Publisher("~closure_ids", String, queue_size=10)
+    marker_pub = rospy.Publisher("~markers", MarkerArray, queue_size=1, latch=True)
+    segments: list[tuple[Any, Any]] = []
+
+    def publish(out: ClosureOutput) -> None:
+        msg = PoseWithCovarianceStamped()
+        msg.header.stamp = rospy.Time.from_sec(out.stamp_s)
+        msg.header.frame_id = out.closure.place_id
+        pose = msg.pose.pose
+        pose.position.x, pose.position.y, pose.position.z = out.position
+        q = out.orientation_xyzw
+        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = q
+        msg.pose.covariance = list(out.covariance)
+        closure_pub.publish(msg)
+        ids_pub.publish(String(data=out.ids_json()))
+        if out.query_position is not None and out.place_position is not None:
+            segments.append((Point(*out.query_position), Point(*out.place_position)))
+            marker = Marker()
+            marker.header.frame_id = map_frame
+            marker.header.stamp = msg.header.stamp
+            marker.ns, marker.id = "pnpgap_closures", 0
+            marker.type, marker.action = Marker.LINE_LIST, Marker.ADD
+            marker.scale.x = 0.2
+            marker.pose.orientation.w = 1.0
+            marker.color = ColorRGBA(1.0, 0.1, 0.1, 1.0)
+            marker.points = [p for pair in segments for p in pair]
+            marker_pub.publish(MarkerArray(markers=[marker]))
+
+    def on_odom(msg: Any) -> None:
+        with lock:
+            core.on_odometry(msg)
+
+    def on_cloud(msg: Any) -> None:
+        with lock:
+            out = core.on_cloud(msg)
+        if out is not None:
+            publish(out)
+
+    def save(_request: Any) -> Any:
+        with lock:
+            try:
+                manifest = core.save(db)
+            except Exception as err:  # a service reports failures instead of dying
+                return TriggerResponse(success=False, message=f"{type(err).__name__}: {err}")
+        return TriggerResponse(success=True, message=str(manifest))
+
+    def load(_request: Any) -> Any:
+        with lock:
+            try:
+                core.load(db)
+            except Exception as err:  # a service reports failures instead of dying
+                return TriggerResponse(success=False, message=f"{type(err).__name__}: {err}")
+            segments.clear()
+        return TriggerResponse(success=True, message=f"{len(recognizer)} places from {db}")
+
+    rospy.Service("~save", Trigger, save)
+    rospy.Service("~load", Trigger, load)
+    rospy.Subscriber("odom", Odometry, on_odom, queue_size=200)
+    rospy.Subscriber("points", PointCloud2, on_cloud, queue_size=5, buff_size=2**24)
+    rospy.loginfo("pnpgap: %d places in the map, saving to %s", len(recognizer), db)
+    rospy.spin()
+    with lock:
+        if len(recognizer):
+            core.save(db)
+
+
+if __name__ == "__main__":
+    main()

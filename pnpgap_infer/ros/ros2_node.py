@@ -1,0 +1,130 @@
+"""ROS 2 node (rclpy): the same shell as the ROS 1 node on :class:`RosClosureCore`.
+
+Untested in CI (rclpy is not installable there); all logic is in the tested core. Topics,
+services and parameters are those of :mod:`pnpgap_infer.ros.ros1_node` (``points``, ``odom``
+in; ``~/closure``, ``~/closure_ids``, ``~/markers`` out; ``~/save``, ``~/load``).
+
+Run: ``python -m pnpgap_infer.ros.ros2_node --ros-args -p db:=/maps/farm``.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from ..detector import DEFAULT_EXCLUDE_RECENT, ClosureDetector
+from ..replay import database_path
+from .core import ClosureOutput, RosClosureCore
+from .ros1_node import _open
+
+__all__ = ["main"]
+
+
+def main() -> None:
+    """Start the node and spin until shutdown (the map is saved on shutdown)."""
+    try:
+        import rclpy
+        from geometry_msgs.msg import Point, PoseWithCovarianceStamped
+        from nav_msgs.msg import Odometry
+        from rclpy.node import Node
+        from sensor_msgs.msg import PointCloud2
+        from std_msgs.msg import ColorRGBA, String
+        from std_srvs.srv import Trigger
+        from visualization_msgs.msg import Marker, MarkerArray
+    except ImportError as err:
+        raise ImportError("the ROS 2 node needs rclpy and a sourced ROS 2 install") from err
+
+    rclpy.init()
+    node = Node("pnpgap")
+    for name, default in (("db", ""), ("model", ""), ("map_frame", "odom")):
+        node.declare_parameter(name, default)
+    node.declare_parameter("exclude_recent", DEFAULT_EXCLUDE_RECENT)
+    node.declare_parameter("threads", 0)
+    db_param = node.get_parameter("db").value
+    if not db_param:
+        node.get_logger().fatal("pnpgap: the db parameter (map path) is required")
+        raise SystemExit(2)
+    db = database_path(db_param)
+    recognizer = _open(
+        db, node.get_parameter("model").value, node.get_parameter("threads").value or None
+    )
+    core = RosClosureCore(
+        ClosureDetector(recognizer, exclude_recent=node.get_parameter("exclude_recent").value)
+    )
+    map_frame = node.get_parameter("map_frame").value
+    lock = threading.Lock()
+    closure_pub = node.create_publisher(PoseWithCovarianceStamped, "~/closure", 10)
+    ids_pub = node.create_publisher(String, "~/closure_ids", 10)
+    marker_pub = node.create_publisher(MarkerArray, "~/markers", 1)
+    segments: list[tuple[Any, Any]] = []
+
+    def publish(out: ClosureOutput, stamp: Any) -> None:
+        msg = PoseWithCovarianceStamped()
+        msg.header.stamp = stamp
+        msg.header.frame_id = out.closure.place_id
+        pose = msg.pose.pose
+        pose.position.x, pose.position.y, pose.position.z = out.position
+        q = out.orientation_xyzw
+        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = q
+        msg.pose.covariance = list(out.covariance)
+        closure_pub.publish(msg)
+        ids_pub.publish(String(data=out.ids_json()))
+        if out.query_position is not None and out.place_position is not None:
+            segments.append((Point(*out.query_position), Point(*out.place_position)))
+            marker = Marker()
+            marker.header.frame_id = map_frame
+            marker.header.stamp = stamp
+            marker.ns, marker.id = "pnpgap_closures", 0
+            marker.type, marker.action = Marker.LINE_LIST, Marker.ADD
+            marker.scale.x = 0.2
+            marker.pose.orientation.w = 1.0
+            marker.color = ColorRGBA(r=1.0, g=0.1, b=0.1, a=1.0)
+            marker.points = [p for pair in segments for p in pair]
+            marker_pub.publish(MarkerArray(markers=[marker]))
+
+    def on_odom(msg: Any) -> None:
+        with lock:
+            core.on_odometry(msg)
+
+    def on_cloud(msg: Any) -> None:
+        with lock:
+            out = core.on_cloud(msg)
+        if out is not None:
+            publish(out, msg.header.stamp)
+
+    def save(_request: Any, response: Any) -> Any:
+        with lock:
+            try:
+                response.message, response.success = str(core.save(db)), True
+            except Exception as err:  # a service reports failures instead of dying
+                response.message, response.success = f"{type(err).__name__}: {err}", False
+        return response
+
+    def load(_request: Any, response: Any) -> Any:
+        with lock:
+            try:
+                core.load(db)
+                segments.clear()
+                response.message, response.success = f"{len(recognizer)} places", True
+            except Exception as err:  # a service reports failures instead of dying
+                response.message, response.success = f"{type(err).__name__}: {err}", False
+        return response
+
+    node.create_service(Trigger, "~/save", save)
+    node.create_service(Trigger, "~/load", load)
+    node.create_subscription(Odometry, "odom", on_odom, 200)
+    node.create_subscription(PointCloud2, "points", on_cloud, 5)
+    try:
+        rclpy.spin(node)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        with lock:
+            if len(recognizer):
+                core.save(db)
+        node.destroy_node()
+        rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    main()
