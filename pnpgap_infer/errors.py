@@ -40,7 +40,8 @@ class IndexMismatchError(PnpgapError):
 
 
 class ConcurrentWriteError(PnpgapError):
-    """Another process holds a database's writer lock, or saved it since this copy was loaded."""
+    """Another writer holds a database's lock, or a save would overwrite a generation that
+    the saving copy does not derive from (another writer's newer commit, another database)."""
 
 
 class ProviderError(PnpgapError):

@@ -653,7 +653,11 @@ class PlaceDatabase:
         }
 
     def save(
-        self, path: str | Path, *, lock_timeout_s: float = DEFAULT_SAVE_LOCK_TIMEOUT_S
+        self,
+        path: str | Path,
+        *,
+        lock_timeout_s: float = DEFAULT_SAVE_LOCK_TIMEOUT_S,
+        replace: bool = False,
     ) -> Path:
         """Write the database atomically (see module docstring); returns the manifest path.
 
@@ -661,11 +665,14 @@ class PlaceDatabase:
             path: ``index.faiss`` (or its manifest ``index.json``).
             lock_timeout_s: how long to wait for another process's save to finish (not used
                 when this database holds the writer lock of ``path`` already).
+            replace: overwrite a database at ``path`` that this one was not loaded from (or
+                that another writer saved since); without it that is refused.
 
         Raises:
             ConcurrentWriteError: another writer holds the lock after ``lock_timeout_s``, or
-                saved a newer generation since this database was loaded from (or saved to)
-                ``path``; the database on disk is left as it is.
+                ``path`` holds a generation this database does not derive from (another
+                writer saved since this one was loaded from or saved to ``path``, or it is
+                another database); the database on disk is left as it is.
             IndexMismatchError: the manifest path holds a file that is not a pnpgap database
                 (for instance a model sidecar of the same stem), which is never overwritten.
             OSError: the folder is not writable or the disk is full (the old database stays,
@@ -677,20 +684,20 @@ class PlaceDatabase:
         with self._save_lock:
             held = self._writer_lock
             if held is not None and _same_file(held.manifest_path, manifest_path):
-                self._save_locked(manifest_path, folder, stem)
+                self._save_locked(manifest_path, folder, stem, replace)
             else:
                 lock = DatabaseLock(manifest_path)
                 lock.acquire(lock_timeout_s)
                 try:
-                    self._save_locked(manifest_path, folder, stem)
+                    self._save_locked(manifest_path, folder, stem, replace)
                 finally:
                     lock.release()
         return manifest_path
 
-    def _save_locked(self, manifest_path: Path, folder: Path, stem: str) -> None:
+    def _save_locked(self, manifest_path: Path, folder: Path, stem: str, replace: bool) -> None:
         """The save itself, under the writer lock of ``manifest_path``."""
         check_faiss_name_free(manifest_path.with_suffix(".faiss"), manifest_path)
-        on_disk = self._check_base(manifest_path)
+        on_disk = self._check_base(manifest_path, replace)
         with self._lock.read():  # only while copying to memory: the disk writes run unlocked
             payloads = self._payloads()
             summary = self.summary()
@@ -748,19 +755,27 @@ class PlaceDatabase:
             "saved %d places to %s (generation %d)", summary["count"], manifest_path, generation
         )
 
-    def _check_base(self, manifest_path: Path) -> int:
-        """The generation on disk (0: none), refusing one saved by another writer meanwhile."""
+    def _check_base(self, manifest_path: Path, replace: bool) -> int:
+        """The generation on disk (0: none), refusing to overwrite one this copy does not
+        derive from: another writer's newer commit, or an unrelated database."""
         if not manifest_path.exists():
             return 0
-        current = int(read_manifest(manifest_path)["generation"])
+        facts = read_manifest(manifest_path)
+        current = int(facts["generation"])
         derived = self.path is not None and _same_file(manifest_path_for(self.path), manifest_path)
-        if derived and self._generation and current != self._generation:
+        if replace or (derived and current == self._generation):
+            return current
+        if derived:
             raise ConcurrentWriteError(
                 f"{manifest_path}: generation {current} was saved by another writer after this "
                 f"copy was loaded or saved (generation {self._generation}); saving would drop "
                 "its places. Nothing was written: load the database again, add to it, then save"
             )
-        return current
+        raise ConcurrentWriteError(
+            f"{manifest_path}: already holds a database ({facts['count']} places, generation "
+            f"{current}) that this one was not loaded from; saving would replace it. Nothing "
+            "was written: load it to add to it, save elsewhere, or pass replace=True"
+        )
 
     # ------------------------------------------------------------------ writer lock
     def acquire_writer_lock(

@@ -183,17 +183,23 @@ _WORKER = textwrap.dedent(
                 if loaded.search(rows(1)[0], k=1)[0].row >= len(loaded):
                     report["errors"].append("row out of range")
                 continue
+            # A real writer describes scans between saves (~10 ms per scan); the lock is no
+            # queue, so a writer re-taking it in a tight loop could starve the other one.
+            time.sleep(0.02)
             ids = [f"{tag}-{batch}-{i}" for i in range(10)]
-            if role == "writer":  # keeps its copy; reloads when another writer got ahead
-                database.add(rows(10), scan_ids=ids)
-                try:
-                    database.save(path)
-                except Exception as err:
-                    if type(err).__name__ != "ConcurrentWriteError":
-                        raise
-                    report["conflicts"] += 1
-                    database = PlaceDatabase.load(path)
-                    batch += 1
+            if role == "writer":  # keeps its copy; on a conflict reloads, re-adds, retries
+                vectors = rows(10)
+                for _ in range(20):
+                    database.add(vectors, scan_ids=ids)
+                    try:
+                        database.save(path)
+                        break
+                    except Exception as err:
+                        if type(err).__name__ != "ConcurrentWriteError":
+                            raise
+                        report["conflicts"] += 1
+                        database = PlaceDatabase.load(path)
+                else:
                     continue
             else:  # "session": lock, load, add, save, unlock
                 with PlaceDatabase.load(path, lock=True, lock_timeout_s=10) as session:
@@ -262,3 +268,17 @@ def test_stress_two_writers_lose_nothing(tmp_path: Path) -> None:
     assert len(final) == len(expected)
     leftovers = [p.name for p in manifest.parent.iterdir() if p.name.startswith(".index.json.")]
     assert leftovers == []
+
+
+def test_a_new_database_never_replaces_an_existing_one_silently(tmp_path: Path) -> None:
+    manifest = new_map(tmp_path)
+    fresh = PlaceDatabase(DIM)
+    fresh.add(unit_rows(2, seed=8))
+    with pytest.raises(
+        ConcurrentWriteError, match=r"already holds a database \(20 places"
+    ) as caught:
+        fresh.save(manifest)
+    assert str(manifest) in str(caught.value)
+    assert len(PlaceDatabase.load(manifest)) == 20
+    fresh.save(manifest, replace=True)
+    assert len(PlaceDatabase.load(manifest)) == 2
