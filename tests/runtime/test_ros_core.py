@@ -1,0 +1,240 @@
+"""RosClosureCore driven with message-like objects, and the rospy node against a real roscore."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Callable
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+from test_replay import out_and_back
+
+from pnpgap_infer.detector import ClosureDetector
+from pnpgap_infer.poses import quaternions_of
+from pnpgap_infer.recognizer import PlaceRecognizer
+from pnpgap_infer.ros import RosClosureCore, stamp_seconds
+
+T0 = 1_700_000_000
+
+
+def stamp(seconds: float, ros1: bool = False) -> SimpleNamespace:
+    sec, nsec = int(seconds), round((seconds - int(seconds)) * 1e9)
+    return SimpleNamespace(secs=sec, nsecs=nsec) if ros1 else SimpleNamespace(sec=sec, nanosec=nsec)
+
+
+def cloud(points: npt.NDArray[np.float32], seconds: float, ros1: bool = False) -> SimpleNamespace:
+    fields = [
+        SimpleNamespace(name=n, offset=4 * i, datatype=7, count=1)
+        for i, n in enumerate(("x", "y", "z", "intensity"))
+    ]
+    return SimpleNamespace(
+        header=SimpleNamespace(stamp=stamp(seconds, ros1), frame_id="lidar"),
+        height=1, width=len(points), fields=fields, is_bigendian=False, point_step=16,
+        row_step=16 * len(points), data=np.ascontiguousarray(points, "<f4").tobytes(),
+    )  # fmt: skip
+
+
+def odometry(pose: npt.NDArray[np.float64], seconds: float, ros1: bool = False) -> SimpleNamespace:
+    qx, qy, qz, qw = quaternions_of(pose[np.newaxis, :3, :3])[0]
+    inner = SimpleNamespace(
+        position=SimpleNamespace(x=pose[0, 3], y=pose[1, 3], z=pose[2, 3]),
+        orientation=SimpleNamespace(x=qx, y=qy, z=qz, w=qw),
+    )
+    return SimpleNamespace(
+        header=SimpleNamespace(stamp=stamp(seconds, ros1)), pose=SimpleNamespace(pose=inner)
+    )
+
+
+@pytest.fixture
+def model(make_tiny_onnx: Callable[..., Path]) -> Path:
+    return make_tiny_onnx()
+
+
+def run_core(model: Path, ros1: bool) -> tuple[RosClosureCore, list[Any], Any]:
+    scans, poses = out_and_back()
+    core = RosClosureCore(ClosureDetector(PlaceRecognizer(model), exclude_recent=4))
+    outputs = []
+    for i, (points, pose) in enumerate(zip(scans, poses, strict=True)):
+        # Odometry arrives at 20 Hz, a little before and after each cloud.
+        core.on_odometry(odometry(pose, T0 + 0.1 * i - 0.02, ros1))
+        core.on_odometry(odometry(pose, T0 + 0.1 * i + 0.03, ros1))
+        out = core.on_cloud(cloud(points, T0 + 0.1 * i, ros1))
+        if out is not None:
+            outputs.append(out)
+    return core, outputs, poses
+
+
+@pytest.mark.parametrize("ros1", [False, True], ids=["ros2-stamps", "ros1-stamps"])
+def test_core_turns_clouds_and_odometry_into_closures(model: Path, ros1: bool) -> None:
+    core, outputs, poses = run_core(model, ros1)
+    assert outputs and core.clouds == len(poses) and core.skipped == 0
+    for out in outputs:
+        c = out.closure
+        assert c.pose_source == "yaw+odometry"
+        np.testing.assert_allclose(out.position, c.relative_pose[:3, 3])
+        expected = (np.linalg.inv(poses[c.place_row]) @ poses[c.query_row])[:3, 3]
+        np.testing.assert_allclose(out.position, expected, atol=1e-6)
+        assert np.linalg.norm(out.orientation_xyzw) == pytest.approx(1.0)
+        assert len(out.covariance) == 36 and out.covariance[0] == pytest.approx(4.0)
+        np.testing.assert_allclose(out.query_position, poses[c.query_row][:3, 3], atol=1e-9)
+        ids = json.loads(out.ids_json())
+        assert ids["query"] == c.query_id and ids["query"].startswith("lidar@")
+    assert stamp_seconds(stamp(12.5, ros1)) == pytest.approx(12.5)
+
+
+def test_core_skips_a_bad_cloud_and_saves_and_loads_the_map(model: Path, tmp_path: Path) -> None:
+    core, _, _ = run_core(model, ros1=False)
+    bad = cloud(np.zeros((3, 4), np.float32), T0 + 50.0)
+    bad.fields = bad.fields[:2]  # no z
+    assert core.on_cloud(bad) is None and core.skipped == 1
+    places = len(core.detector.recognizer)
+    core.save(tmp_path / "map" / "index.faiss")
+    core.load(tmp_path / "map" / "index.faiss")
+    assert len(core.detector.recognizer) == places and core.detector.poses == {}
+
+
+def test_core_without_odometry_gives_yaw_only_closures(model: Path) -> None:
+    scans, _ = out_and_back()
+    core = RosClosureCore(ClosureDetector(PlaceRecognizer(model), exclude_recent=4))
+    outputs = [core.on_cloud(cloud(p, T0 + 0.1 * i)) for i, p in enumerate(scans)]
+    found = [o for o in outputs if o is not None]
+    assert found and all(o.closure.pose_source == "yaw" and o.query_position is None for o in found)
+
+
+# ------------------------------------------------------------------------- real ROS 1 master
+DIST_PACKAGES = "/usr/lib/python3/dist-packages"
+
+
+def _ros1_env(tmp_path: Path, port: int) -> dict[str, str]:
+    python_path = os.pathsep.join(p for p in (os.environ.get("PYTHONPATH", ""), DIST_PACKAGES) if p)
+    return {
+        **os.environ,
+        "ROS_MASTER_URI": f"http://127.0.0.1:{port}",
+        "ROS_IP": "127.0.0.1",
+        "ROS_HOME": str(tmp_path / "ros_home"),
+        "ROS_LOG_DIR": str(tmp_path / "ros_log"),
+        "PYTHONPATH": python_path,
+    }
+
+
+def _ros1_available() -> str | None:
+    if shutil.which("roscore") is None:
+        return "roscore not installed (Debian: apt-get install ros-core python3-rospy ...)"
+    probe = "import rospy, sensor_msgs.msg, nav_msgs.msg, std_srvs.srv, visualization_msgs.msg"
+    env = {**os.environ, "PYTHONPATH": DIST_PACKAGES}
+    result = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, timeout=60)
+    if result.returncode:
+        return "rospy or the message packages are not importable: " + result.stderr.decode()[-200:]
+    return None
+
+
+PUBLISHER = textwrap.dedent(
+    """
+    import json, sys, time
+    import numpy as np
+    import rospy
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import PointCloud2, PointField
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    data = np.load(sys.argv[1])
+    scans = [data[f"scan{i}"] for i in range(int(data["count"]))]
+    poses, quats = data["poses"], data["quats"]
+    rospy.init_node("pnpgap_test_publisher")
+    received = []
+    rospy.Subscriber("/pnpgap/closure_ids", String, lambda m: received.append(json.loads(m.data)))
+    clouds = rospy.Publisher("/points", PointCloud2, queue_size=100)
+    odom = rospy.Publisher("/odom", Odometry, queue_size=100)
+    deadline = time.time() + 60
+    def connected():
+        return clouds.get_num_connections() > 0 and odom.get_num_connections() > 0
+    while not connected() and time.time() < deadline:
+        time.sleep(0.1)
+    time.sleep(0.5)
+    fields = [PointField(n, 4 * i, 7, 1) for i, n in enumerate(("x", "y", "z", "intensity"))]
+    t0 = 1_700_000_000.0
+    for i, points in enumerate(scans):
+        for dt in (-0.02, 0.03):
+            msg = Odometry()
+            msg.header.stamp = rospy.Time.from_sec(t0 + 0.1 * i + dt)
+            p = msg.pose.pose
+            p.position.x, p.position.y, p.position.z = poses[i, :3, 3]
+            p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = quats[i]
+            odom.publish(msg)
+        msg = PointCloud2()
+        msg.header.stamp = rospy.Time.from_sec(t0 + 0.1 * i)
+        msg.header.frame_id = "lidar"
+        msg.height, msg.width, msg.fields = 1, len(points), fields
+        msg.is_bigendian, msg.point_step, msg.row_step = False, 16, 16 * len(points)
+        msg.data, msg.is_dense = points.astype("<f4").tobytes(), True
+        time.sleep(0.05)
+        clouds.publish(msg)
+        time.sleep(0.25)
+    time.sleep(2.0)
+    rospy.wait_for_service("/pnpgap/save", timeout=30)
+    saved = rospy.ServiceProxy("/pnpgap/save", Trigger)()
+    print(json.dumps({"closures": received, "saved": saved.success, "message": saved.message}))
+    """
+)
+
+
+def test_ros1_node_publishes_the_expected_closures_against_a_real_master(
+    model: Path, tmp_path: Path
+) -> None:
+    reason = _ros1_available()
+    if reason:
+        pytest.skip(reason)
+    _, expected, poses = run_core(model, ros1=True)
+    scans, _ = out_and_back()
+    arrays = {f"scan{i}": s for i, s in enumerate(scans)}
+    quats = quaternions_of(poses[:, :3, :3])
+    np.savez(tmp_path / "seq.npz", count=len(scans), poses=poses, quats=quats, **arrays)
+    (tmp_path / "publisher.py").write_text(PUBLISHER)
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    env = _ros1_env(tmp_path, port)
+    processes: list[subprocess.Popen[bytes]] = []
+    try:
+        master = subprocess.Popen(
+            ["roscore", "-p", str(port)], env=env, stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL, start_new_session=True,
+        )  # fmt: skip
+        processes.append(master)
+        time.sleep(3.0)
+        node = subprocess.Popen(
+            [sys.executable, "-m", "pnpgap_infer.ros.ros1_node", f"_db:={tmp_path / 'map'}",
+             f"_model:={model}", "_exclude_recent:=4", "__name:=pnpgap"],
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+        )  # fmt: skip
+        processes.append(node)
+        result = subprocess.run(
+            [sys.executable, str(tmp_path / "publisher.py"), str(tmp_path / "seq.npz")],
+            env=env, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr[-2000:]
+        report = json.loads(result.stdout.strip().splitlines()[-1])
+    finally:
+        for process in reversed(processes):
+            if process.poll() is None:
+                os.killpg(process.pid, 2)  # SIGINT: roscore and rospy shut down cleanly
+                try:
+                    process.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    os.killpg(process.pid, 9)
+    got = [(c["query_row"], c["place_row"]) for c in report["closures"]]
+    assert got == [(o.closure.query_row, o.closure.place_row) for o in expected]
+    assert report["saved"], report["message"]
+    assert (tmp_path / "map" / "index.json").is_file()
