@@ -47,6 +47,15 @@ class _Reader:
         self.offset += count
         return self.data[start : self.offset]
 
+    def skip(self, count: int, what: str) -> None:
+        """Step over ``count`` bytes (vector data) without copying them."""
+        if count < 0 or count > len(self.data) - self.offset:
+            raise self.fail(
+                f"{what} claims {count} bytes at offset {self.offset}, the file has "
+                f"{len(self.data) - self.offset} left"
+            )
+        self.offset += count
+
     def unpack(self, layout: str, what: str) -> tuple[int | float, ...]:
         return struct.unpack(layout, self.take(struct.calcsize(layout), what))
 
@@ -103,7 +112,7 @@ def _index(reader: _Reader, dim: int, count: int, allowed: tuple[bytes, ...]) ->
         floats = reader.integer("<Q", "vector data length")
         if floats != count * dim:
             raise reader.fail(f"vector data of {floats} floats, expected {count} x {dim}")
-        reader.take(4 * floats, "vector data")
+        reader.skip(4 * floats, "vector data")
     elif fourcc == _HNSW:
         _hnsw(reader, count)
         _index(reader, dim, count, allowed=(_FLAT,))
@@ -168,7 +177,7 @@ def _ivf(reader: _Reader, dim: int, count: int) -> None:
     ids = []
     for size in sizes.tolist():
         if size:
-            reader.take(size * code_size, "inverted list codes")
+            reader.skip(size * code_size, "inverted list codes")
             ids.append(np.frombuffer(reader.take(8 * size, "inverted list ids"), "<i8"))
     if count and not np.array_equal(np.sort(np.concatenate(ids)), np.arange(count)):
         raise reader.fail("inverted list ids are not the rows 0..count-1, each once")
