@@ -401,9 +401,10 @@ def _plot(path: Path, detector: ClosureDetector) -> Path:
             axes.plot(
                 [query[0, 3], place[0, 3]],
                 [query[1, 3], place[1, 3]],
-                "-",
+                "-o",
                 color="tab:red",
                 linewidth=1.5,
+                markersize=3,
                 label="accepted closure" if index == 0 else None,
             )
         axes.set_aspect("equal", adjustable="datalim")

@@ -146,7 +146,7 @@ def query(
         "<pcap>#<frame>.",
     ),
     db: Path = typer.Option(
-        ..., "--db", readable=False, help="The database (index.faiss or index.json)."
+        ..., "--db", readable=False, help="The database (map/, index.faiss or index.json)."
     ),
     model: Path | None = typer.Option(
         None,
@@ -193,6 +193,8 @@ def query(
     points, source = read_recorded_scan(
         scan, format=format, topic=topic, index=index, metadata=metadata
     )
+    if db.is_dir():  # a map folder, as replay writes it
+        db = db / "index.faiss"
     recognizer = PlaceRecognizer(model, db, threads=threads)
     matches = recognizer.query(
         points,

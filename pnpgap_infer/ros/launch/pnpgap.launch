@@ -1,7 +1,8 @@
-<!-- pnpgap loop-closure node (ROS 1). The node is a Python module of the pnpgap package, so it
-     runs without a catkin workspace:
-       roslaunch pnpgap_infer/ros/launch/pnpgap.launch db:=/maps/farm points:=/os_cloud_node/points odom:=/odom
-     python: the interpreter that has pnpgap installed (e.g. the venv's bin/python). -->
+<!-- pnpgap loop-closure node (ROS 1), runnable without a catkin workspace:
+       export ROS_PACKAGE_PATH=$(python -c 'import pnpgap_infer.ros, os; print(os.path.dirname(pnpgap_infer.ros.__file__))'):$ROS_PACKAGE_PATH
+       roslaunch pnpgap_ros pnpgap.launch db:=/maps/farm points:=/os_cloud_node/points odom:=/odom
+     `python3` on PATH must import both pnpgap_infer and rospy (a venv made with
+     &#45;-system-site-packages beside Debian's python3-rospy, or PYTHONPATH=/usr/lib/python3/dist-packages). -->
 <launch>
   <arg name="db" />
   <arg name="model" default="" />
@@ -9,9 +10,7 @@
   <arg name="odom" default="/odom" />
   <arg name="exclude_recent" default="30" />
   <arg name="map_frame" default="odom" />
-  <arg name="python" default="python3" />
-  <node name="pnpgap" pkg="rosbash" type="rosrun" output="screen"
-        launch-prefix="$(arg python) -m pnpgap_infer.ros.ros1_node" args="">
+  <node name="pnpgap" pkg="pnpgap_ros" type="pnpgap_node" output="screen">
     <param name="db" value="$(arg db)" />
     <param name="model" value="$(arg model)" />
     <param name="exclude_recent" value="$(arg exclude_recent)" />
