@@ -14,6 +14,7 @@ import os
 import re
 import shutil
 import stat
+import tokenize
 import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -468,13 +469,32 @@ def check_npz(
                             f"{path}: array {name!r} has .npy version {version}, expected 1.0"
                         )
                     header_bytes = member.tell()
+                    while member.read(1 << 20):  # to the end, so zipfile checks the CRC-32
+                        pass
                 _check_npy_member(path, name, shape, dtype, info.file_size - header_bytes, expected)
     except IndexMismatchError:
         raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, ValueError, OSError, EOFError) as err:
-        raise IndexMismatchError(f"{path}: not a readable NPZ archive ({err})") from err
-    except (KeyError, NotImplementedError, RuntimeError, TypeError) as err:
+    except _NPZ_ERRORS as err:
         raise IndexMismatchError(f"{path}: not a readable NPZ archive ({err!r})") from err
+
+
+# What zipfile and numpy's .npy header parser (tokenize + ast.literal_eval) raise on bad bytes
+_NPZ_ERRORS = (
+    zipfile.BadZipFile,
+    zipfile.LargeZipFile,
+    ValueError,
+    OSError,
+    EOFError,
+    KeyError,
+    NotImplementedError,
+    RuntimeError,
+    TypeError,
+    OverflowError,
+    SyntaxError,
+    tokenize.TokenError,
+    RecursionError,
+    MemoryError,
+)
 
 
 def _check_npy_member(

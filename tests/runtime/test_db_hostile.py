@@ -552,3 +552,46 @@ def test_any_manifest_values_load_or_raise_pnpgap_error(
         pass
     finally:
         manifest.write_text(json.dumps(_VALID["facts"]))
+
+
+_FORGED: dict[str, Any] = {}
+
+
+@settings(
+    max_examples=400,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
+@given(
+    st.sampled_from(["flat", "hnsw", "ivf"]),
+    st.sampled_from(["faiss", "ids", "metadata", "signatures"]),
+    st.lists(st.tuples(st.integers(0, 1 << 20), st.integers(0, 255)), min_size=1, max_size=6),
+    st.integers(0, 1 << 20) | st.none(),
+)
+def test_any_forged_data_file_loads_or_raises_pnpgap_error(
+    tmp_path_factory: pytest.TempPathFactory,
+    kind: str,
+    key: str,
+    edits: list[tuple[int, int]],
+    cut: int | None,
+) -> None:
+    if kind not in _FORGED:
+        folder = tmp_path_factory.mktemp(kind)
+        spec = IndexSpec(index_type=kind, ivf_nlist=2, ivf_nprobe=1)
+        manifest = saved(folder, 80, spec=spec, verification=VerificationSpec())
+        files = manifest_of(manifest)["files"]
+        _FORGED[kind] = (manifest, manifest.read_text(), files)
+    manifest, good, files = _FORGED[kind]
+    original = (manifest.parent / files[key]["name"]).read_bytes()
+    data = bytearray(original)
+    for offset, value in edits:
+        data[offset % len(data)] = value
+    forged = bytes(data if cut is None else data[: cut % (len(data) + 1)])
+    try:
+        rewrite(manifest, key, forged)  # size and sha256 made to agree: only the content lies
+        PlaceDatabase.load(manifest)
+    except PnpgapError:
+        pass
+    finally:
+        (manifest.parent / files[key]["name"]).write_bytes(original)
+        manifest.write_text(good)
