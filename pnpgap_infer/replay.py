@@ -272,32 +272,39 @@ def replay(
     revisits = skipped = 0
     started = time.perf_counter()
     number = -1
-    for item in track(items, description="replaying", total=total, show_progress=show_progress):
-        number += item.span
-        pose = trajectory.pose(number, item) if trajectory is not None else None
-        true_position = truth.pose(number, item)[:3, 3] if evaluate and truth else None
-        try:
-            points = item.load()
-            row_before = len(recognizer)
-            closure = detector.process(
-                points,
-                scan_id=_unique_id(recognizer, item.scan_id),
-                stamp_s=item.timestamp,
-                pose=pose,
-            )
-        except ScanFormatError as err:
-            if not skip_bad:
-                raise
-            logger.warning("skipping %s: %s", item.scan_id, err)
-            skipped += 1
-            continue
-        if true_position is not None:
-            revisits += _has_revisit(
-                truth_rows, row_before - exclude_recent, true_position, revisit_m
-            )
-            truth_rows[row_before] = true_position
-        if closure is not None and on_closure is not None:
-            on_closure(closure)
+    try:
+        for item in track(items, description="replaying", total=total, show_progress=show_progress):
+            number += item.span
+            pose = trajectory.pose(number, item) if trajectory is not None else None
+            true_position = truth.pose(number, item)[:3, 3] if evaluate and truth else None
+            try:
+                points = item.load()
+                row_before = len(recognizer)
+                closure = detector.process(
+                    points,
+                    scan_id=_unique_id(recognizer, item.scan_id),
+                    stamp_s=item.timestamp,
+                    pose=pose,
+                )
+            except ScanFormatError as err:
+                if not skip_bad:
+                    raise
+                logger.warning("skipping %s: %s", item.scan_id, err)
+                skipped += 1
+                continue
+            if true_position is not None:
+                revisits += _has_revisit(
+                    truth_rows, row_before - exclude_recent, true_position, revisit_m
+                )
+                truth_rows[row_before] = true_position
+            if closure is not None and on_closure is not None:
+                on_closure(closure)
+    except KeyboardInterrupt:
+        # Ctrl-C keeps what was done: the map and the closures so far are written first.
+        manifest = recognizer.save(db_path)
+        _write_outputs(out, recording, manifest, detector, None, plot=False)
+        logger.warning("interrupted: %d scans saved to %s", len(recognizer), manifest)
+        raise
     seconds = time.perf_counter() - started
     manifest = recognizer.save(db_path)
     latencies = detector.latencies_ms

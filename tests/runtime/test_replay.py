@@ -346,3 +346,40 @@ def test_bad_replay_inputs_are_one_line_errors(tmp_path: Path, model: Path) -> N
     with pytest.raises(DatasetError, match="needs a bag"):
         replay(folder, tmp_path / "m", model=model, odom_topic="/odom")
     assert not (tmp_path / "m").exists()  # nothing was written for bad input
+
+
+def test_replay_ros_and_ouster_modules_import_without_torch_rospy_or_ouster() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import pnpgap_infer.replay, pnpgap_infer.detector, pnpgap_infer.closures\n"
+        "import pnpgap_infer.ros, pnpgap_infer.ros.ros1_node, pnpgap_infer.ros.ros2_node\n"
+        "import pnpgap_infer.io.ouster, pnpgap_infer.io.odometry, pnpgap_infer.io.recorded\n"
+        "from typer.testing import CliRunner\n"
+        "from pnpgap_infer.cli import app\n"
+        "assert CliRunner().invoke(app, ['replay', '--help']).exit_code == 0\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in "
+        "('torch', 'rospy', 'rclpy', 'ouster', 'matplotlib')]\n"
+        "assert not bad, bad\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
+def test_ctrl_c_keeps_the_map_and_the_closures_so_far(tmp_path: Path, model: Path) -> None:
+    scans, _ = out_and_back()
+
+    def stop(closure: Closure) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        replay(
+            write_folder(tmp_path / "s", scans), tmp_path / "map", model=model,
+            exclude_recent=4, on_closure=stop,
+        )  # fmt: skip
+    payload = json.loads((tmp_path / "map" / "closures.json").read_text())
+    assert len(payload["closures"]) == 1
+    manifest = json.loads((tmp_path / "map" / "index.json").read_text())
+    assert manifest["count"] == payload["closures"][0]["query_row"] + 1
