@@ -14,18 +14,21 @@ import os
 import re
 import shutil
 import stat
-import tokenize
 import zipfile
 from collections.abc import Mapping, Sequence
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from ._index_npz import check_npz
 from .atomic import write_bytes_atomic
 from .contract import METRIC
 from .errors import IndexMismatchError
+from .verify.scan_context import ScanContextConfig
+from .verify.store import VerificationSpec
 
 __all__ = [
     "DATABASE_KIND",
@@ -50,6 +53,7 @@ __all__ = [
     "read_regular_file",
     "remove_other_generations",
     "sha256_of",
+    "verification_of",
     "write_durable",
 ]
 
@@ -61,7 +65,9 @@ FORMAT_VERSION = 2
 READABLE_FORMAT_VERSIONS = (1, 2)
 MAX_MANIFEST_BYTES = 1 << 20  # a manifest is ~2 KB; anything this large is not one
 _MAX_DESCRIPTOR_DIM = 1 << 16
-_NPY_HEADER_SLACK = 1 << 16  # the .npy header limit of numpy's own reader
+# Stage-2 settings size per-place buffers before any data file is read
+_MAX_CONTEXT_CELLS = 1 << 16
+_MAX_STORED_POINTS = 1 << 20
 MODEL_SUFFIX = ".model.onnx"  # map/index.model.onnx (+ index.model.json): the map's own model
 
 
@@ -343,6 +349,48 @@ def read_manifest(manifest_path: Path) -> dict[str, Any]:
     return manifest
 
 
+def verification_of(manifest_path: Path, values: Any) -> VerificationSpec | None:
+    """The manifest's stage-2 settings, with the types and sizes checked (they size buffers)."""
+    if values is None:
+        return None
+    problem = _verification_problem(values)
+    if problem is None:
+        try:
+            spec = VerificationSpec.from_dict(dict(values))
+        except (TypeError, ValueError) as err:
+            problem = str(err)
+        else:
+            cells = spec.scan_context.num_rings * spec.scan_context.num_sectors
+            if cells > _MAX_CONTEXT_CELLS or spec.stored_points > _MAX_STORED_POINTS:
+                problem = (
+                    f"{cells} Scan Context cells and {spec.stored_points} stored points per "
+                    f"place; at most {_MAX_CONTEXT_CELLS} and {_MAX_STORED_POINTS}"
+                )
+            else:
+                return spec
+    raise IndexMismatchError(f"{manifest_path}: invalid verification settings ({problem})")
+
+
+def _verification_problem(values: Any) -> str | None:
+    if not isinstance(values, dict):
+        return f"expected an object, found {type(values).__name__}"
+    checks: list[tuple[str, Any, str]] = [
+        ("stored_points", values.get("stored_points", 0), "int"),
+        ("voxel_m", values.get("voxel_m", 0.5), "float"),
+    ]
+    context = values.get("scan_context", {})
+    if not isinstance(context, dict):
+        return f"scan_context must be an object, found {type(context).__name__}"
+    for item in fields(ScanContextConfig):
+        if item.name in context:
+            checks.append((f"scan_context.{item.name}", context[item.name], str(item.type)))
+    for name, value, kind in checks:
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not number or (kind == "int" and not isinstance(value, int)):
+            return f"{name} must be {'an integer' if kind == 'int' else 'a number'}, got {value!r}"
+    return None
+
+
 def _short(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= 80 else f"{text[:77]}..."
@@ -426,105 +474,6 @@ def read_data_files(
     finally:
         for fd in opened.values():
             os.close(fd)
-
-
-def check_npz(
-    path: Path, data: bytes, expected: Mapping[str, tuple[str, tuple[int | None, ...]]]
-) -> None:
-    """Check an NPZ of plain arrays before numpy allocates anything for it.
-
-    ``expected`` maps each array name to its allowed dtype kinds (``"f"``, ``"iu"``, ``"b"``)
-    and shape (``None``: any length on that axis). pnpgap writes NPZs uncompressed, so a
-    compressed member (a zip bomb) is refused, and each member's ``.npy`` header must
-    describe exactly the bytes the member holds: numpy then allocates no more than the
-    file's own size.
-
-    Raises:
-        IndexMismatchError: a bad zip, other members, compression, strings or objects, or a
-            shape that disagrees with ``expected`` or with the member's size.
-    """
-    wanted = {f"{name}.npy": name for name in expected}
-    try:
-        with zipfile.ZipFile(io.BytesIO(data)) as archive:
-            members = archive.infolist()
-            names = sorted(info.filename for info in members)
-            if names != sorted(wanted):
-                raise IndexMismatchError(
-                    f"{path}: holds {_short(names[:8])}, expected the arrays {sorted(expected)}"
-                )
-            for info in members:
-                name = wanted[info.filename]
-                if info.compress_type != zipfile.ZIP_STORED or info.file_size != info.compress_size:
-                    raise IndexMismatchError(
-                        f"{path}: array {name!r} is compressed; pnpgap writes NPZs uncompressed"
-                    )
-                with archive.open(info) as member:
-                    version = np.lib.format.read_magic(member)
-                    if version == (1, 0):
-                        shape, _, dtype = np.lib.format.read_array_header_1_0(member)
-                    elif version == (2, 0):
-                        shape, _, dtype = np.lib.format.read_array_header_2_0(member)
-                    else:
-                        raise IndexMismatchError(
-                            f"{path}: array {name!r} has .npy version {version}, expected 1.0"
-                        )
-                    header_bytes = member.tell()
-                    while member.read(1 << 20):  # to the end, so zipfile checks the CRC-32
-                        pass
-                _check_npy_member(path, name, shape, dtype, info.file_size - header_bytes, expected)
-    except IndexMismatchError:
-        raise
-    except _NPZ_ERRORS as err:
-        raise IndexMismatchError(f"{path}: not a readable NPZ archive ({err!r})") from err
-
-
-# What zipfile and numpy's .npy header parser (tokenize + ast.literal_eval) raise on bad bytes
-_NPZ_ERRORS = (
-    zipfile.BadZipFile,
-    zipfile.LargeZipFile,
-    ValueError,
-    OSError,
-    EOFError,
-    KeyError,
-    NotImplementedError,
-    RuntimeError,
-    TypeError,
-    OverflowError,
-    SyntaxError,
-    tokenize.TokenError,
-    RecursionError,
-    MemoryError,
-)
-
-
-def _check_npy_member(
-    path: Path,
-    name: str,
-    shape: tuple[int, ...],
-    dtype: np.dtype[Any],
-    body_bytes: int,
-    expected: Mapping[str, tuple[str, tuple[int | None, ...]]],
-) -> None:
-    kinds, expected_shape = expected[name]
-    if dtype.hasobject or dtype.kind not in kinds or dtype.fields is not None:
-        raise IndexMismatchError(
-            f"{path}: array {name!r} holds {dtype}, expected {_kind_names(kinds)}"
-        )
-    if len(shape) != len(expected_shape) or any(
-        want is not None and got != want for got, want in zip(shape, expected_shape, strict=True)
-    ):
-        shown = tuple("N" if want is None else want for want in expected_shape)
-        raise IndexMismatchError(f"{path}: {name} has shape {shape}, expected {shown}")
-    needed = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
-    if needed != body_bytes:
-        raise IndexMismatchError(
-            f"{path}: array {name!r} claims {needed} bytes but holds {body_bytes}"
-        )
-
-
-def _kind_names(kinds: str) -> str:
-    names = {"f": "floats", "i": "integers", "u": "unsigned integers", "b": "booleans"}
-    return " or ".join(names[kind] for kind in kinds)
 
 
 def parse_metadata(

@@ -57,7 +57,7 @@ import threading
 import time
 from collections.abc import Sequence
 from contextlib import suppress
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -71,7 +71,6 @@ from ._index_files import (
     FORMAT_VERSION,
     DataFileVanished,
     check_faiss_name_free,
-    check_npz,
     copy_model_beside,
     encode_ids,
     encode_metadata,
@@ -85,14 +84,15 @@ from ._index_files import (
     read_manifest,
     remove_other_generations,
     sha256_of,
+    verification_of,
     write_durable,
 )
 from ._index_memory import NO_SEGMENT, MetadataColumns, ReadWriteLock, as_column
+from ._index_npz import check_npz
 from .contract import DESCRIPTOR_DIM, METRIC
 from .errors import ConcurrentWriteError, IndexMismatchError, ModelContractError
 from .hints import needs
 from .locking import DEFAULT_SAVE_LOCK_TIMEOUT_S, DatabaseLock
-from .verify.scan_context import ScanContextConfig
 from .verify.score import DEFAULT_CALIBRATION, ScoreCalibration
 from .verify.store import PlaceSignature, SignatureStore, VerificationSpec
 
@@ -116,8 +116,6 @@ _SINGLE_THREAD_MAX_PLACES = 200_000
 _LOAD_ATTEMPTS = 20  # a load retries when a commit deleted a file between manifest and open
 # Bounds on manifest values that size allocations before any data file is read
 _MAX_SPEC_VALUE = 1 << 20
-_MAX_CONTEXT_CELLS = 1 << 16
-_MAX_STORED_POINTS = 1 << 20
 UNIT_NORM_TOLERANCE = 1e-3  # fp16 models give norms within ~1e-4; anything further is a bug
 _FAISS_HINT = needs("the place database", "faiss", packages=["faiss-cpu"])
 
@@ -951,7 +949,7 @@ class PlaceDatabase:
             spec = IndexSpec.from_dict(dict(manifest["index_spec"]))
         except (TypeError, ValueError) as err:
             raise IndexMismatchError(f"{manifest_path}: invalid index_spec ({err})") from err
-        verification = _verification_of(manifest_path, manifest.get("verification"))
+        verification = verification_of(manifest_path, manifest.get("verification"))
         return cls(
             dim,
             spec=spec,
@@ -1028,48 +1026,6 @@ def _generation_moved(manifest_path: Path, manifest: dict[str, Any]) -> bool:
         return bool(read_manifest(manifest_path)["generation"] != manifest["generation"])
     except IndexMismatchError:
         return False
-
-
-def _verification_of(manifest_path: Path, values: Any) -> VerificationSpec | None:
-    """The manifest's stage-2 settings, with the types and sizes checked (they size buffers)."""
-    if values is None:
-        return None
-    problem = _verification_problem(values)
-    if problem is None:
-        try:
-            spec = VerificationSpec.from_dict(dict(values))
-        except (TypeError, ValueError) as err:
-            problem = str(err)
-        else:
-            cells = spec.scan_context.num_rings * spec.scan_context.num_sectors
-            if cells > _MAX_CONTEXT_CELLS or spec.stored_points > _MAX_STORED_POINTS:
-                problem = (
-                    f"{cells} Scan Context cells and {spec.stored_points} stored points per "
-                    f"place; at most {_MAX_CONTEXT_CELLS} and {_MAX_STORED_POINTS}"
-                )
-            else:
-                return spec
-    raise IndexMismatchError(f"{manifest_path}: invalid verification settings ({problem})")
-
-
-def _verification_problem(values: Any) -> str | None:
-    if not isinstance(values, dict):
-        return f"expected an object, found {type(values).__name__}"
-    checks: list[tuple[str, Any, str]] = [
-        ("stored_points", values.get("stored_points", 0), "int"),
-        ("voxel_m", values.get("voxel_m", 0.5), "float"),
-    ]
-    context = values.get("scan_context", {})
-    if not isinstance(context, dict):
-        return f"scan_context must be an object, found {type(context).__name__}"
-    for item in fields(ScanContextConfig):
-        if item.name in context:
-            checks.append((f"scan_context.{item.name}", context[item.name], str(item.type)))
-    for name, value, kind in checks:
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if not number or (kind == "int" and not isinstance(value, int)):
-            return f"{name} must be {'an integer' if kind == 'int' else 'a number'}, got {value!r}"
-    return None
 
 
 def map_model_file(path: str | Path) -> Path | None:
