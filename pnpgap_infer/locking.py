@@ -94,10 +94,11 @@ class DatabaseLock:
             return
         if not timeout_s >= 0:
             raise ValueError(f"lock timeout must be >= 0 seconds, got {timeout_s}")
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_BINARY", 0), 0o666)
+        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_BINARY", 0) | getattr(os, "O_NONBLOCK", 0)
+        fd = os.open(self.path, flags, 0o666)
         deadline = time.monotonic() + timeout_s
         try:
-            while not _try_lock(fd):
+            while not self._try(fd):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise ConcurrentWriteError(
@@ -124,6 +125,16 @@ class DatabaseLock:
         with suppress(OSError):  # closing the descriptor drops the lock anyway
             _unlock(fd)
         os.close(fd)
+
+    def _try(self, fd: int) -> bool:
+        try:
+            return _try_lock(fd)
+        except OSError as err:
+            raise OSError(
+                err.errno,
+                f"{self.path}: cannot take the database's writer lock ({err.strerror}); the "
+                "file system may not support locks (some network file systems)",
+            ) from err
 
     @staticmethod
     def _record_holder(fd: int) -> None:
