@@ -103,8 +103,8 @@ class DatabaseLock:
                 if left <= 0:
                     raise ConcurrentWriteError(
                         f"{self.manifest_path}: {self._holder(fd)} is writing this database "
-                        f"(lock {self.path}, waited {timeout_s:g} s); let it finish, or open "
-                        "the database read-only (load without lock, never save)"
+                        f"(lock {self.path}, waited {timeout_s:g} s); let it finish or stop "
+                        "it, then try again (readers need no lock)"
                     )
                 time.sleep(min(_POLL_S, left))
         except BaseException:
