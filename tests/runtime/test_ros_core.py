@@ -20,6 +20,7 @@ import numpy.typing as npt
 import pytest
 from test_replay import out_and_back
 
+import pnpgap_infer.ros as ros_core_module
 from pnpgap_infer.detector import ClosureDetector
 from pnpgap_infer.poses import quaternions_of
 from pnpgap_infer.recognizer import PlaceRecognizer
@@ -207,6 +208,7 @@ def test_ros1_node_publishes_the_expected_closures_against_a_real_master(
         port = probe.getsockname()[1]
     env = _ros1_env(tmp_path, port)
     processes: list[subprocess.Popen[bytes]] = []
+    node_log = (tmp_path / "node.log").open("wb")
     try:
         master = subprocess.Popen(
             ["roscore", "-p", str(port)], env=env, stdout=subprocess.DEVNULL,
@@ -214,17 +216,25 @@ def test_ros1_node_publishes_the_expected_closures_against_a_real_master(
         )  # fmt: skip
         processes.append(master)
         time.sleep(3.0)
+        # The launch file, so it is tested too; its node runs the python3 first on PATH.
+        package = Path(ros_core_module.__file__).parent
+        node_env = {
+            **env,
+            "ROS_PACKAGE_PATH": f"{package}{os.pathsep}/usr/share",
+            "PATH": f"{Path(sys.executable).parent}{os.pathsep}{env['PATH']}",
+        }
         node = subprocess.Popen(
-            [sys.executable, "-m", "pnpgap_infer.ros.ros1_node", f"_db:={tmp_path / 'map'}",
-             f"_model:={model}", "_exclude_recent:=4", "__name:=pnpgap"],
-            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+            ["roslaunch", "-p", str(port), "pnpgap_ros", "pnpgap.launch",
+             f"db:={tmp_path / 'map'}", f"model:={model}", "exclude_recent:=4"],
+            env=node_env, stdout=node_log, stderr=subprocess.STDOUT, start_new_session=True,
         )  # fmt: skip
         processes.append(node)
         result = subprocess.run(
             [sys.executable, str(tmp_path / "publisher.py"), str(tmp_path / "seq.npz")],
             env=env, capture_output=True, text=True, timeout=120,
         )  # fmt: skip
-        assert result.returncode == 0, result.stderr[-2000:]
+        log = (tmp_path / "node.log").read_text(errors="replace")[-2000:]
+        assert result.returncode == 0, result.stderr[-2000:] + log
         report = json.loads(result.stdout.strip().splitlines()[-1])
     finally:
         for process in reversed(processes):
@@ -234,6 +244,8 @@ def test_ros1_node_publishes_the_expected_closures_against_a_real_master(
                     process.wait(timeout=15)
                 except subprocess.TimeoutExpired:
                     os.killpg(process.pid, 9)
+        node_log.close()
+    assert expected, "the synthetic sequence must give closures"
     got = [(c["query_row"], c["place_row"]) for c in report["closures"]]
     assert got == [(o.closure.query_row, o.closure.place_row) for o in expected]
     assert report["saved"], report["message"]
