@@ -12,7 +12,8 @@ accepted closures are written for a pose-graph back end:
 - ``closures.png``: the trajectory with the accepted closures (needs the ``[plot]`` extra).
 
 Poses come from a pose file (``x y z`` or KITTI 3x4 lines, one per scan, or a TUM trajectory
-interpolated at the scan stamps) or from a bag's odometry topic, interpolated likewise. They
+interpolated at the scan stamps) or from a bag's odometry (or ``/tf``) topic, interpolated
+likewise. They
 are kept as full SE(3) in the replay (the database itself stores positions).
 """
 
@@ -154,6 +155,7 @@ def _trajectory(
     odom_topic: str | None,
     recording: Path,
     total: int,
+    tf_child: str | None = None,
 ) -> _Trajectory | None:
     if poses is not None and odom_topic is not None:
         raise ValueError("give either poses or odom_topic, not both")
@@ -166,7 +168,7 @@ def _trajectory(
             )
         from .io.odometry import read_bag_trajectory
 
-        trajectory = read_bag_trajectory(recording, odom_topic)
+        trajectory = read_bag_trajectory(recording, odom_topic, child_frame=tf_child)
         return _Trajectory(trajectory, f"{recording}:{odom_topic}", total, by_line=False)
     return None
 
@@ -192,6 +194,7 @@ def replay(
     model: str | Path | None = None,
     poses: str | Path | None = None,
     odom_topic: str | None = None,
+    tf_child: str | None = None,
     topic: str | None = None,
     metadata: str | Path | None = None,
     out_dir: str | Path | None = None,
@@ -216,7 +219,9 @@ def replay(
         db: the map (``map/`` or ``map/index.faiss``), saved at the end.
         model: the ONNX model (default: the map's own, or the shipped one).
         poses: a pose file (``x y z`` / KITTI lines per scan, or TUM by stamp).
-        odom_topic: a bag's ``nav_msgs/Odometry`` (or pose) topic, interpolated to scan stamps.
+        odom_topic: a bag's ``nav_msgs/Odometry`` (or pose, or ``/tf``) topic, interpolated
+            to scan stamps.
+        tf_child: with a tf ``odom_topic``, the frame whose pose to follow (``base_link``).
         topic: the bag's PointCloud2 topic (default: the only one).
         metadata: an Ouster pcap's sensor ``.json`` (default: beside the pcap).
         out_dir: where the outputs go (default: the map's folder).
@@ -254,7 +259,7 @@ def replay(
     db_path = database_path(db)
     out = Path(out_dir) if out_dir is not None else db_path.parent
     total, items = _open_recording(recording, topic, metadata)
-    trajectory = _trajectory(poses, odom_topic, recording, total)
+    trajectory = _trajectory(poses, odom_topic, recording, total, tf_child)
     truth = (
         _Trajectory(read_poses(ground_truth), str(ground_truth), total, by_line=True)
         if ground_truth is not None

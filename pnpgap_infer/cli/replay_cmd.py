@@ -43,6 +43,9 @@ def replay(
     odom_topic: str | None = typer.Option(
         None, "--odom-topic", help="The bag's nav_msgs/Odometry topic (interpolated to scans)."
     ),
+    tf_child: str | None = typer.Option(
+        None, "--tf-child", help="With --odom-topic /tf: the frame to follow (base_link)."
+    ),
     topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic of a bag."),
     metadata: Path | None = typer.Option(
         None, "--metadata", readable=False, help="Ouster sensor .json (default: beside the pcap)."
@@ -108,6 +111,7 @@ def replay(
         model=model,
         poses=poses,
         odom_topic=odom_topic,
+        tf_child=tf_child,
         topic=topic,
         metadata=metadata,
         out_dir=out,

@@ -383,3 +383,64 @@ def test_ctrl_c_keeps_the_map_and_the_closures_so_far(tmp_path: Path, model: Pat
     assert len(payload["closures"]) == 1
     manifest = json.loads((tmp_path / "map" / "index.json").read_text())
     assert manifest["count"] == payload["closures"][0]["query_row"] + 1
+
+
+def write_tf_bag(path: Path, scans: list[Any], poses: npt.NDArray[np.float64]) -> Path:
+    """A ROS1 bag with clouds and /tf: map -> odom (identity) and odom -> base_link per scan."""
+    pytest.importorskip("rosbags")
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    from pnpgap_infer.poses import quaternions_of
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    # Noetic's bundled store lacks tf2_msgs; a bag carries its own definition.
+    store.register(
+        get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+    )
+    types: Any = store.types
+    tf_type, cloud_type = "tf2_msgs/msg/TFMessage", "sensor_msgs/msg/PointCloud2"
+
+    def transform(parent: str, child: str, pose: Any, stamp_ns: int) -> Any:
+        qx, qy, qz, qw = quaternions_of(pose[np.newaxis, :3, :3])[0]
+        header = types["std_msgs/msg/Header"](seq=0, stamp=_stamp(types, stamp_ns), frame_id=parent)
+        return types["geometry_msgs/msg/TransformStamped"](
+            header=header,
+            child_frame_id=child,
+            transform=types["geometry_msgs/msg/Transform"](
+                translation=types["geometry_msgs/msg/Vector3"](*pose[:3, 3]),
+                rotation=types["geometry_msgs/msg/Quaternion"](qx, qy, qz, qw),
+            ),
+        )
+
+    with Writer(path) as writer:
+        clouds = writer.add_connection("/points", cloud_type, typestore=store)
+        tf = writer.add_connection("/tf", tf_type, typestore=store)
+        for i, (points, pose) in enumerate(zip(scans, poses, strict=True)):
+            stamp = T0_NS + i * STEP_NS
+            message = types[tf_type](
+                transforms=[
+                    transform("map", "odom", np.eye(4), stamp),
+                    transform("odom", "base_link", pose, stamp),
+                ]
+            )
+            writer.write(tf, stamp, store.serialize_ros1(message, tf_type))
+            writer.write(
+                clouds,
+                stamp,
+                store.serialize_ros1(cloud_msg(types, points, stamp, True), cloud_type),
+            )
+    return path
+
+
+def test_replay_follows_a_tf_frame(tmp_path: Path, model: Path) -> None:
+    scans, poses = out_and_back(length=6)
+    bag = write_tf_bag(tmp_path / "tf.bag", scans, poses)
+    replay(bag, tmp_path / "map", model=model, odom_topic="/tf", tf_child="base_link",
+           exclude_recent=2, out_dir=tmp_path / "out")  # fmt: skip
+    tum = read_poses(tmp_path / "out" / "trajectory.tum")
+    np.testing.assert_allclose(tum.matrices(), poses, atol=1e-6)
+    with pytest.raises(DatasetError, match=r"tf\.bag: '/tf' is a tf topic.*--tf-child"):
+        replay(bag, tmp_path / "m2", model=model, odom_topic="/tf")
+    with pytest.raises(DatasetError, match=r"child frame 'lidar'.*\['base_link', 'odom'\]"):
+        replay(bag, tmp_path / "m2", model=model, odom_topic="/tf", tf_child="lidar")
