@@ -182,8 +182,8 @@ PUBLISHER = textwrap.dedent(
         msg.data, msg.is_dense = points.astype("<f4").tobytes(), True
         time.sleep(0.05)
         clouds.publish(msg)
-        time.sleep(0.25)
-    time.sleep(2.0)
+        time.sleep(0.1)  # the node takes ~10-50 ms a cloud; it queues 5
+    time.sleep(1.5)
     rospy.wait_for_service("/pnpgap/save", timeout=30)
     saved = rospy.ServiceProxy("/pnpgap/save", Trigger)()
     print(json.dumps({"closures": received, "saved": saved.success, "message": saved.message}))
