@@ -38,7 +38,8 @@ state of that moment.
 the database's writer lock (:mod:`pnpgap_infer.locking`, an OS lock on ``map/.index.lock``),
 waiting up to ``lock_timeout_s`` for another writer, and refuses
 (:class:`~pnpgap_infer.errors.ConcurrentWriteError`) to replace a generation that another
-writer saved after this copy was loaded or last saved, since that would drop its places. A
+writer saved after this copy was loaded or last saved, since that would drop its places, or
+a database this copy was not loaded from at all (unless ``replace=True``). A
 writer that wants the map to itself for a whole session loads with ``lock=True`` (or calls
 :meth:`PlaceDatabase.acquire_writer_lock`): other writers then fail at once instead of at
 their save. Clean-up runs under the lock, so it never deletes another writer's files in
