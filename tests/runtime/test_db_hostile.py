@@ -109,7 +109,8 @@ def test_newer_format_is_refused_by_version(tmp_path: Path) -> None:
 
 
 def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+    return peak / (1 << 20) if sys.platform == "darwin" else peak / 1024
 
 
 def test_faiss_file_claiming_2_gib_is_refused_without_allocating(tmp_path: Path) -> None:
