@@ -503,16 +503,17 @@ class PlaceRecognizer:
         return replace(match, relative_pose=result.transform)
 
     # ------------------------------------------------------------------ saving / loading
-    def save(self, path: str | Path | None = None) -> Path:
+    def save(self, path: str | Path | None = None, *, replace: bool = False) -> Path:
         """Save the database atomically (default: where it was last loaded/saved) -> manifest.
 
         The map folder also receives a copy of the model (``index.model.onnx`` + sidecar), so
-        the folder alone reopens with ``PlaceRecognizer(database=path)``.
+        the folder alone reopens with ``PlaceRecognizer(database=path)``. A map on disk that
+        this database was not loaded from or saved to is never overwritten unless ``replace``.
         """
         target = path if path is not None else self._database.path
         if target is None:
             raise ValueError("this database was never saved or loaded: give save() a path")
-        return self._database.save(target)
+        return self._database.save(target, replace=replace)
 
     def load(self, path: str | Path) -> None:
         """Replace the database with a saved one (checked against this model)."""

@@ -121,26 +121,26 @@ def scan_context(
             f"{source}: {count} finite points within {config.max_range_m} m, a Scan Context "
             f"needs at least {config.min_points}"
         )
-    np.sqrt(radius, out=radius)
-    radius *= np.float32(rings / config.max_range_m)
+    # Non-finite points give NaN cells and heights; they all land in the dropped cell.
     with np.errstate(invalid="ignore"):
-        cell = radius.astype(np.intp)  # non-finite values land in the dropped cell below
-    np.minimum(cell, rings - 1, out=cell)
-    cell *= sectors
-    turns = np.arctan2(y, x)
-    turns *= np.float32(sectors / (2.0 * np.pi))
-    # turns lie in [-sectors/2, sectors/2], so one wrap of the negatives equals ``% sectors``
-    # (integer modulo is the slowest step on a full scan).
-    with np.errstate(invalid="ignore"):
+        np.sqrt(radius, out=radius)
+        radius *= np.float32(rings / config.max_range_m)
+        cell = radius.astype(np.intp)
+        np.minimum(cell, rings - 1, out=cell)
+        cell *= sectors
+        turns = np.arctan2(y, x)
+        turns *= np.float32(sectors / (2.0 * np.pi))
+        # turns lie in [-sectors/2, sectors/2], so one wrap of the negatives equals
+        # ``% sectors`` (integer modulo is the slowest step on a full scan).
         sector = np.floor(turns, out=turns).astype(np.intp)
-    sector[sector < 0] += sectors
-    np.minimum(sector, sectors - 1, out=sector)
-    cell += sector
-    cell[~valid] = rings * sectors
-    # Heights above the lowest point are >= 0, so 0 can mark an empty cell.
-    lowest = np.min(z, where=valid, initial=np.inf)
-    image = np.zeros(rings * sectors + 1, dtype=np.float32)
-    np.maximum.at(image, cell, z - lowest)
+        sector[sector < 0] += sectors
+        np.minimum(sector, sectors - 1, out=sector)
+        cell += sector
+        cell[~valid] = rings * sectors
+        # Heights above the lowest point are >= 0, so 0 can mark an empty cell.
+        lowest = np.min(z, where=valid, initial=np.inf)
+        image = np.zeros(rings * sectors + 1, dtype=np.float32)
+        np.maximum.at(image, cell, z - lowest)
     return image[:-1].reshape(rings, sectors)
 
 
