@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Reproduces the shipped default model (pnpgap_infer/assets/default.onnx) on a CPU, and the
-# figures of its model card (pnpgap_infer/assets/MODEL_CARD.md).
+# Trains the replacement of the shipped default model on a CPU and measures it beside every
+# baseline (docs/default_model_training.md); it ships only when the rules there hold.
 #
 # Data: scripts/default_model_data.sh (36 randomised training fields of 9 presets and 5
 # sensors, 3 validation fields, held-out test fields of all 10 presets; the citrus-hedgerow
@@ -23,21 +23,31 @@ for folder in "$OUT"/val/*/; do TRAIN+=(--val "${folder%/}"); done
 COMMON=(--preset cpu-small --config "$HERE/default_model.yaml" --set train.threads="$THREADS")
 resume_flag() { if [[ -f "$1/last.pt" ]]; then echo --resume; fi; }
 
-# With SLC (the paper's PointNetPGAP-SLC) and without it, same data, seed and budget.
-pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --out "$OUT/slc" $(resume_flag "$OUT/slc")
+# Without SLC (the candidate) and with SLC on segment labels shared across fields (the
+# comparison); SLC with one class per segment of every field collapses the descriptor (see
+# docs/default_model_training.md). The no-SLC run continues from the committed checkpoint when
+# OUT has none: training/checkpoints/default_v2/noslc/last.pt.
+if [[ ! -f "$OUT/noslc/last.pt" && -f "$HERE/../training/checkpoints/default_v2/noslc/last.pt" ]]; then
+  mkdir -p "$OUT/noslc" && cp "$HERE/../training/checkpoints/default_v2/noslc/"{last.pt,metrics.csv} "$OUT/noslc/"
+fi
 pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --no-slc --out "$OUT/noslc" $(resume_flag "$OUT/noslc")
+pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --set data.segment_labels=shared --out "$OUT/slc" \
+    $(resume_flag "$OUT/slc")
 python "$HERE/untrained_checkpoint.py" "$OUT/untrained/best.pt" --num-points 2048
 
-for run in slc noslc untrained; do
+for run in noslc slc untrained; do
   pnpgap export "$OUT/$run/best.pt" -o "$OUT/$run/$run.onnx"
 done
 # int8 variant: kept only if its Recall@1 on a validation field is within 1 point of fp32.
-pnpgap export "$OUT/slc/best.pt" -o "$OUT/slc/slc.int8.onnx" --precision int8 \
+pnpgap export "$OUT/noslc/best.pt" -o "$OUT/noslc/noslc.int8.onnx" --precision int8 \
     --held-out "$OUT/val/orchard-s500-r" || echo "int8 refused (recall dropped by more than 1 point)"
+# Match.score calibration and loop-closure gate, fitted on the validation fields.
+python -m benchmarks.score_calibration --model "$OUT/noslc/noslc.onnx" --data "$OUT/val" \
+    --write-sidecar "$OUT/noslc/noslc.json" --json "$OUT/noslc/calibration.json"
 
 # Every method on the held-out fields, side by side (the model card's table).
-for split in test test-os0; do
-  pnpgap bench retrieval --data "$OUT/$split" --no-train --onnx-model "$OUT/slc/slc.onnx" \
+for split in test test-os0 test-livox; do
+  pnpgap bench retrieval --data "$OUT/$split" --no-train --onnx-model "$OUT/noslc/noslc.onnx" \
       --baselines untrained,scancontext,scancontext-exhaustive,rerank,pipeline \
       --out "$OUT/bench-$split"
 done
