@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -110,14 +110,20 @@ def _labels(field: FieldAnswers, top1: npt.NDArray[np.int64], radius_m: float) -
     )
 
 
-def _reranked(field: FieldAnswers, weight: float) -> tuple[npt.NDArray[np.int64], Any]:
-    """(top-1 scan per query, its evidence) after re-ranking by ``weight``."""
+def _reranked(
+    field: FieldAnswers, weight: float
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """(candidate column, top-1 scan, its evidence) per query after re-ranking by ``weight``."""
+    from pnpgap_infer.verify.score import ScoreCalibration
+
     present = field.candidates >= 0
-    sims = np.where(present, field.similarities, 0.0)
-    evidence = np.where(present, weight * sims - np.where(present, field.distances, 0.0), -np.inf)
+    evidence = ScoreCalibration(stage2_similarity_weight=weight).evidence(
+        np.where(present, field.similarities, 0.0), np.where(present, field.distances, 0.0)
+    )
+    evidence = np.where(present, evidence, -np.inf)
     best = np.argmax(evidence, axis=1)
     picked = np.arange(len(best))
-    return field.candidates[picked, best], evidence[picked, best]
+    return best, field.candidates[picked, best], evidence[picked, best]
 
 
 def fit_logistic(x: npt.ArrayLike, y: npt.ArrayLike, iterations: int = 50) -> tuple[float, float]:
@@ -163,14 +169,14 @@ def fit_calibration(
     for weight in WEIGHTS:
         hits = positives = 0
         for field in fields:
-            labels = _labels(field, _reranked(field, weight)[0], radius_m)
+            labels = _labels(field, _reranked(field, weight)[1], radius_m)
             hits += int(labels.is_true.sum())
             positives += int(labels.has_revisit.sum())
         recall[weight] = hits / max(positives, 1)
     weight = max(WEIGHTS, key=lambda w: (round(recall[w], 4), -abs(w - 0.5)))
     evidence, truth2, sims1, truth1 = [], [], [], []
     for field in fields:
-        top1, top_evidence = _reranked(field, weight)
+        _, top1, top_evidence = _reranked(field, weight)
         keep = top1 >= 0
         evidence.append(top_evidence[keep])
         truth2.append(_labels(field, top1, radius_m).is_true[keep])
@@ -182,7 +188,9 @@ def fit_calibration(
     x1, y1 = np.concatenate(sims1), np.concatenate(truth1)
     b2, s2 = fit_logistic(x2, y2)
     b1, s1 = fit_logistic(x1, y1)
-    scores2 = 1.0 / (1.0 + np.exp(-(b2 + s2 * x2)))
+    # evidence x2 is the score's input: weight 1 and distance 0 pass it through unchanged
+    fitted = ScoreCalibration(stage2_bias=b2, stage2_slope=s2, stage2_similarity_weight=1.0)
+    scores2 = fitted.stage2(x2, np.zeros_like(x2))
     min_score = _min_score_for_precision(scores2, y2, precision)
     calibration = ScoreCalibration(
         stage1_bias=b1,
@@ -206,40 +214,45 @@ GATE_MIN_SCORES = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 GATE_CONSECUTIVE = (1, 2, 3)
 
 
-def _gate_outcome(
-    field: FieldAnswers, calibration: Any, gate_config: Any, radius_m: float
-) -> tuple[int, int, int]:
-    """(accepted, accepted and true, queries with a true revisit) of one gate over one field."""
-    from pnpgap_infer.gate import LoopClosureGate
+@dataclass(frozen=True)
+class _GateStream:
+    """One field's two-stage top-1 answers as the robot loop's gate sees them, in order."""
+
+    matches: list[list[Any]]
+    is_true: npt.NDArray[np.bool_]
+    positives: int
+
+
+def _gate_stream(field: FieldAnswers, calibration: Any, radius_m: float) -> _GateStream:
     from pnpgap_infer.index import Match
 
-    weight = calibration.stage2_similarity_weight
-    top1, evidence = _reranked(field, weight)
-    picked = np.argmax(
-        np.where(
-            field.candidates >= 0,
-            weight * np.where(field.candidates >= 0, field.similarities, 0.0)
-            - np.where(field.candidates >= 0, field.distances, 0.0),
-            -np.inf,
-        ),
-        axis=1,
-    )
+    column, top1, _ = _reranked(field, calibration.stage2_similarity_weight)
+    picked = np.arange(len(top1))
+    sims = field.similarities[picked, column]
+    scores = calibration.stage2(sims, field.distances[picked, column])
     labels = _labels(field, top1, radius_m)
-    scores = 1.0 / (1.0 + np.exp(-(calibration.stage2_bias + calibration.stage2_slope * evidence)))
+    matches: list[list[Any]] = []
+    for qi, row in enumerate(top1.tolist()):
+        if row < 0:
+            matches.append([])
+            continue
+        x, y, z = (float(v) for v in field.positions[row])
+        match = Match(0, row, str(row), float(sims[qi]), 0.0, (x, y, z), None, None)
+        matches.append([replace(match, score=float(scores[qi]))])
+    return _GateStream(matches, labels.is_true, int(labels.has_revisit.sum()))
+
+
+def _gate_outcome(stream: _GateStream, gate_config: Any) -> tuple[int, int, int]:
+    """(accepted, accepted and true, queries with a true revisit) of one gate over one field."""
+    from pnpgap_infer.gate import LoopClosureGate
+
     gate = LoopClosureGate(gate_config)
     accepted = true_accepted = 0
-    for qi, row in enumerate(top1.tolist()):
-        matches = []
-        if row >= 0:
-            x, y, z = (float(v) for v in field.positions[row])
-            similarity = float(field.similarities[qi, picked[qi]])
-            matches = [
-                Match(0, row, str(row), similarity, 0.0, (x, y, z), None, None, float(scores[qi]))
-            ]
+    for qi, matches in enumerate(stream.matches):
         if gate.update(matches) is not None:
             accepted += 1
-            true_accepted += int(labels.is_true[qi])
-    return accepted, true_accepted, int(labels.has_revisit.sum())
+            true_accepted += int(stream.is_true[qi])
+    return accepted, true_accepted, stream.positives
 
 
 def sweep_gate(
@@ -248,17 +261,18 @@ def sweep_gate(
     """Precision/recall of every gate setting of the grid, and the chosen one."""
     from pnpgap_infer.gate import GateConfig
 
+    streams = {field.name: _gate_stream(field, calibration, radius_m) for field in fields}
     rows = []
     for min_score in GATE_MIN_SCORES:
         for consecutive in GATE_CONSECUTIVE:
             config = GateConfig(min_score=min_score, consecutive=consecutive)
             per_field = {}
             totals = np.zeros(3, np.int64)
-            for field in fields:
-                outcome = _gate_outcome(field, calibration, config, radius_m)
+            for name, stream in streams.items():
+                outcome = _gate_outcome(stream, config)
                 totals += outcome
                 acc, hit, pos = outcome
-                per_field[field.name] = {
+                per_field[name] = {
                     "precision": round(hit / acc, 4) if acc else None,
                     "recall": round(hit / max(pos, 1), 4),
                 }
@@ -311,16 +325,9 @@ def write_sidecar(path: Path, result: dict[str, Any]) -> None:
 
 
 def _folders(data: Sequence[str]) -> list[Path]:
-    found: list[Path] = []
-    for entry in data:
-        root = Path(entry)
-        if (root / "extracted").is_dir() or (root / "positions.txt").exists():
-            found.append(root)
-        else:
-            found.extend(sorted(p for p in root.iterdir() if p.is_dir()))
-    if not found:
-        raise PnpgapError(f"no sequence folders under {', '.join(data)}")
-    return found
+    from pnpgap.training.sequences import list_sequences
+
+    return [folder for entry in data for folder in list_sequences(entry)]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

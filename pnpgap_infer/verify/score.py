@@ -61,21 +61,6 @@ def _sigmoid(value: float) -> float:
     return exp / (1.0 + exp)
 
 
-def stage1_score(similarity: float) -> float:
-    """Score of a descriptor-only match from its inner-product similarity."""
-    return _sigmoid(STAGE1_BIAS + STAGE1_SLOPE * similarity)
-
-
-def stage2_evidence(similarity: float, scan_context_distance: float) -> float:
-    """What stage 2 ranks candidates by: higher is more alike."""
-    return STAGE2_SIMILARITY_WEIGHT * similarity - scan_context_distance
-
-
-def stage2_score(similarity: float, scan_context_distance: float) -> float:
-    """Score of a verified candidate from its similarity and Scan Context distance."""
-    return _sigmoid(STAGE2_BIAS + STAGE2_SLOPE * stage2_evidence(similarity, scan_context_distance))
-
-
 #: Key of a model's own score fit in its sidecar's ``extra``.
 SCORE_SIDECAR_KEY = "match_score"
 
@@ -148,3 +133,18 @@ def calibration_of(extra: Mapping[str, Any], *, source: str) -> ScoreCalibration
     if not isinstance(stored, Mapping):
         raise ModelFileError(f"{source}: {SCORE_SIDECAR_KEY} must be a mapping")
     return ScoreCalibration.from_dict(stored, source=source)
+
+
+def stage1_score(similarity: float) -> float:
+    """Score of a descriptor-only match under the shipped model's calibration."""
+    return DEFAULT_CALIBRATION.stage1(similarity)
+
+
+def stage2_evidence(similarity: float, scan_context_distance: float) -> float:
+    """What stage 2 ranks candidates by under the shipped model's calibration."""
+    return float(DEFAULT_CALIBRATION.evidence(similarity, scan_context_distance))
+
+
+def stage2_score(similarity: float, scan_context_distance: float) -> float:
+    """Score of a verified candidate under the shipped model's calibration."""
+    return float(DEFAULT_CALIBRATION.stage2(similarity, scan_context_distance))
