@@ -24,6 +24,7 @@ from ..detector import DEFAULT_EXCLUDE_RECENT, ClosureDetector
 from ..recognizer import PlaceRecognizer
 from ..replay import database_path
 from .core import ClosureOutput, RosClosureCore
+from .messages import MessageTypes, closure_messages
 
 __all__ = ["main"]
 
@@ -72,29 +73,16 @@ def main() -> None:
     marker_pub = rospy.Publisher("~markers", MarkerArray, queue_size=1, latch=True)
     segments: list[tuple[Any, Any]] = []
 
+    types = MessageTypes(PoseWithCovarianceStamped, String, Point, Marker, MarkerArray, ColorRGBA)
+
     def publish(out: ClosureOutput) -> None:
-        msg = PoseWithCovarianceStamped()
-        msg.header.stamp = rospy.Time.from_sec(out.stamp_s)
-        msg.header.frame_id = out.closure.place_id
-        pose = msg.pose.pose
-        pose.position.x, pose.position.y, pose.position.z = out.position
-        q = out.orientation_xyzw
-        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = q
-        msg.pose.covariance = list(out.covariance)
-        closure_pub.publish(msg)
-        ids_pub.publish(String(data=out.ids_json()))
-        if out.query_position is not None and out.place_position is not None:
-            segments.append((Point(*out.query_position), Point(*out.place_position)))
-            marker = Marker()
-            marker.header.frame_id = map_frame
-            marker.header.stamp = msg.header.stamp
-            marker.ns, marker.id = "pnpgap_closures", 0
-            marker.type, marker.action = Marker.LINE_LIST, Marker.ADD
-            marker.scale.x = 0.2
-            marker.pose.orientation.w = 1.0
-            marker.color = ColorRGBA(1.0, 0.1, 0.1, 1.0)
-            marker.points = [p for pair in segments for p in pair]
-            marker_pub.publish(MarkerArray(markers=[marker]))
+        pose_msg, ids_msg, markers = closure_messages(
+            out, rospy.Time.from_sec(out.stamp_s), segments, map_frame, types
+        )
+        closure_pub.publish(pose_msg)
+        ids_pub.publish(ids_msg)
+        if markers is not None:
+            marker_pub.publish(markers)
 
     def on_odom(msg: Any) -> None:
         with lock:
