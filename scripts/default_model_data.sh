@@ -32,30 +32,25 @@ columns() {
 jobs_file=$(mktemp)
 trap 'rm -f "$jobs_file"' EXIT
 if [[ $WHAT == train || $WHAT == all ]]; then
-  seed=100
+  # Two rounds over the presets, the sensors rotating on across both: three fields each from
+  # seed 100, then a second round cut at nine fields (seeds 200-208: two each of orchard,
+  # cherry, strawberry-tunnel and apple-young, one apple-leafoff).
   k=0
-  for preset in "${TRAIN_PRESETS[@]}"; do
-    for _ in 1 2 3; do
-      sensor=${TRAIN_SENSORS[$((k % ${#TRAIN_SENSORS[@]}))]}
-      echo "$OUT/train --preset $preset --sensor $sensor $(columns "$sensor") --seed $seed" \
-        "--scans-per-meter 0.5" >>"$jobs_file"
-      seed=$((seed + 1))
-      k=$((k + 1))
+  training_round() {  # first seed, fields per preset, last seed
+    local seed=$1 preset n
+    for preset in "${TRAIN_PRESETS[@]}"; do
+      for ((n = 0; n < $2; n++)); do
+        ((seed <= $3)) || return 0
+        sensor=${TRAIN_SENSORS[$((k % ${#TRAIN_SENSORS[@]}))]}
+        echo "$OUT/train --preset $preset --sensor $sensor $(columns "$sensor") --seed $seed" \
+          "--scans-per-meter 0.5" >>"$jobs_file"
+        seed=$((seed + 1))
+        k=$((k + 1))
+      done
     done
-  done
-  # A second round, cut at nine fields (seeds 200-208: two each of orchard, cherry,
-  # strawberry-tunnel and apple-young, one apple-leafoff), the sensors rotating on.
-  seed=200
-  for preset in "${TRAIN_PRESETS[@]}"; do
-    for _ in 1 2; do
-      if ((seed > 208)); then break 2; fi
-      sensor=${TRAIN_SENSORS[$((k % ${#TRAIN_SENSORS[@]}))]}
-      echo "$OUT/train --preset $preset --sensor $sensor $(columns "$sensor") --seed $seed" \
-        "--scans-per-meter 0.5" >>"$jobs_file"
-      seed=$((seed + 1))
-      k=$((k + 1))
-    done
-  done
+  }
+  training_round 100 3 126
+  training_round 200 2 208
   # Validation (model selection only): three presets, unseen seeds, the most common sensor.
   echo "$OUT/val --preset orchard --sensor vlp-32c --seed 500 --scans-per-meter 0.5" >>"$jobs_file"
   echo "$OUT/val --preset vineyard --sensor vlp-32c --seed 501 --scans-per-meter 0.5" >>"$jobs_file"
