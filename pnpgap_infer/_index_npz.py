@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from .errors import IndexMismatchError
+from .io.npy import read_npy_header
 
 __all__ = ["check_npz"]
 
@@ -55,15 +56,7 @@ def check_npz(
                         f"{path}: array {name!r} is compressed; pnpgap writes NPZs uncompressed"
                     )
                 with archive.open(info) as member:
-                    version = np.lib.format.read_magic(member)
-                    if version == (1, 0):
-                        shape, _, dtype = np.lib.format.read_array_header_1_0(member)
-                    elif version == (2, 0):
-                        shape, _, dtype = np.lib.format.read_array_header_2_0(member)
-                    else:
-                        raise IndexMismatchError(
-                            f"{path}: array {name!r} has .npy version {version}, expected 1.0"
-                        )
+                    shape, _, dtype = read_npy_header(member)
                     header_bytes = member.tell()
                     while member.read(1 << 20):  # to the end, so zipfile checks the CRC-32
                         pass

@@ -6,6 +6,7 @@ import io
 import math
 import tokenize
 from pathlib import Path
+from typing import IO, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -20,6 +21,21 @@ _HEADER_ERRORS = (
     ValueError, OSError, EOFError, TypeError, SyntaxError, tokenize.TokenError, RecursionError,
     MemoryError,
 )  # fmt: skip
+
+
+def read_npy_header(stream: IO[bytes]) -> tuple[tuple[int, ...], bool, np.dtype[Any]]:
+    """(shape, Fortran order, dtype) of a .npy stream, reading its header and no array data.
+
+    Raises:
+        ValueError: a format version other than 1.0 or 2.0 (numpy's parser raises the errors
+            of ``_HEADER_ERRORS`` on malformed headers).
+    """
+    version = np.lib.format.read_magic(stream)
+    if version == (1, 0):
+        return np.lib.format.read_array_header_1_0(stream)
+    if version == (2, 0):
+        return np.lib.format.read_array_header_2_0(stream)
+    raise ValueError(f"unsupported .npy format version {version}")
 
 
 def read_npy(path: str | Path) -> npt.NDArray[np.float32]:
@@ -43,13 +59,7 @@ def read_npy(path: str | Path) -> npt.NDArray[np.float32]:
     path = Path(path)
     stream = io.BytesIO(data)
     try:
-        version = np.lib.format.read_magic(stream)
-        if version == (1, 0):
-            shape, fortran_order, dtype = np.lib.format.read_array_header_1_0(stream)
-        elif version == (2, 0):
-            shape, fortran_order, dtype = np.lib.format.read_array_header_2_0(stream)
-        else:
-            raise ValueError(f"unsupported .npy format version {version}")
+        shape, fortran_order, dtype = read_npy_header(stream)
     except _HEADER_ERRORS as err:
         raise ScanFormatError(
             f"{path}: not a readable .npy array of points ({err}); pickled objects are refused"
