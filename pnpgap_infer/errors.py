@@ -10,6 +10,7 @@ __all__ = [
     "ModelContractError",
     "ModelFileError",
     "PnpgapError",
+    "PoseError",
     "ProviderError",
     "ScanFormatError",
 ]
@@ -42,6 +43,10 @@ class IndexMismatchError(PnpgapError):
 class ConcurrentWriteError(PnpgapError):
     """Another writer holds a database's lock, or a save would overwrite a generation that
     the saving copy does not derive from (another writer's newer commit, another database)."""
+
+
+class PoseError(PnpgapError, ValueError):
+    """A pose is not a position, a 4x4 / 3x4 rigid transform or a position + quaternion."""
 
 
 class ProviderError(PnpgapError):
