@@ -178,9 +178,13 @@ class LossConfig:
     # True: an anchor's negatives are every pool member the mining rule allows (the other
     # tuples' scans too); False: only its own mined negatives, the paper's hardest-of-m.
     in_batch_negatives: bool = True
+    # Hard-negative schedule: for the first N epochs the triplet term averages the hinge over
+    # all allowed negatives, then only the hardest counts (LazyTriplet). 0 = hardest throughout.
+    mean_negative_epochs: int = 0
 
     def __post_init__(self) -> None:
         _check_min("loss.margin", self.margin, 0)
+        _check_min("loss.mean_negative_epochs", self.mean_negative_epochs, 0)
         if not 0.0 <= self.alpha <= 1.0:
             raise ConfigError(f"loss.alpha must be in [0, 1], got {self.alpha}")
         _check_min("loss.num_negatives", self.num_negatives, 1)

@@ -56,6 +56,8 @@ def batched_lazy_triplet_loss(
     pool: torch.Tensor,
     negative_mask: torch.Tensor,
     margin: float = 0.5,
+    *,
+    hardest: bool = True,
 ) -> torch.Tensor:
     """LazyTriplet over T tuples that share one pool of candidate negatives.
 
@@ -73,6 +75,9 @@ def batched_lazy_triplet_loss(
         pool: (P, d) candidate negative descriptors.
         negative_mask: (T, P) bool.
         margin: the triplet margin.
+        hardest: ``True`` (LazyTriplet): only the closest allowed negative counts; ``False``:
+            the mean hinge over all allowed negatives, a softer signal for the first epochs of a
+            hard-negative schedule.
 
     Returns:
         Scalar loss.
@@ -93,12 +98,16 @@ def batched_lazy_triplet_loss(
         )
     d_ap = descriptor_distance(anchors, positives)  # (T,)
     d_all = descriptor_distance(anchors[:, None, :], pool[None, :, :])  # (T, P)
-    d_an = d_all.masked_fill(~negative_mask, float("inf")).min(dim=1).values
     has_negative = negative_mask.any(dim=1)
     if not bool(has_negative.any()):
         return anchors.sum() * 0.0
-    losses = F.relu(d_ap[has_negative] - d_an[has_negative] + margin)
-    return losses.mean()
+    if hardest:
+        d_an = d_all.masked_fill(~negative_mask, float("inf")).min(dim=1).values
+        losses = F.relu(d_ap[has_negative] - d_an[has_negative] + margin)
+        return losses.mean()
+    hinges = F.relu(d_ap[:, None] - d_all + margin) * negative_mask
+    per_tuple = hinges.sum(dim=1) / negative_mask.sum(dim=1).clamp(min=1)
+    return per_tuple[has_negative].mean()
 
 
 def segment_loss(log_probs: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:

@@ -457,8 +457,12 @@ def train_step(
     generator: torch.Generator,
     *,
     timings: dict[str, float] | None = None,
+    epoch: int | None = None,
 ) -> tuple[float, float, float]:
     """One optimiser step on one pool of scans; returns (loss, triplet, segment) values.
+
+    ``epoch`` drives the hard-negative schedule (``loss.mean_negative_epochs``); ``None``
+    means past it (hardest negatives only).
 
     ``timings``, when given, accumulates the seconds of each phase of :data:`PHASES` after
     "data" (the caller times building the batch), so the benchmark times the trainer's own code.
@@ -474,8 +478,9 @@ def train_step(
         descriptors, log_probs = net(points)
     clock.lap("forward")
     descriptors = descriptors.float()  # losses in fp32 whatever the autocast dtype
+    hardest = epoch is None or epoch >= lc.mean_negative_epochs
     lt = batched_lazy_triplet_loss(
-        descriptors[anchors], descriptors[positives], descriptors, mask, lc.margin
+        descriptors[anchors], descriptors[positives], descriptors, mask, lc.margin, hardest=hardest
     )
     ls = segment_loss(log_probs.float(), labels) if log_probs is not None else None
     loss = combined_loss(lt, ls, lc.alpha)
@@ -763,7 +768,7 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
             for chunk in _progress(batches, show, f"epoch {epoch}"):
                 batch = dataset.make_batch(chunk, rng)
                 values = train_step(
-                    net, batch, optimizer, scaler, config, device, amp_dtype, generator
+                    net, batch, optimizer, scaler, config, device, amp_dtype, generator, epoch=epoch
                 )
                 if not math.isfinite(values[0]):
                     raise FloatingPointError(f"epoch {epoch}: the training loss became {values[0]}")

@@ -98,3 +98,25 @@ def test_combined_loss() -> None:
     assert float(combined_loss(lt, None)) == pytest.approx(0.4)
     with pytest.raises(ValueError, match="alpha"):
         combined_loss(lt, ls, alpha=1.5)
+
+
+def test_mean_negative_mode_averages_the_hinge_over_allowed_negatives() -> None:
+    """hardest=False (the schedule's first epochs) averages hinges; hardest=True takes the min."""
+    anchors = torch.tensor([[1.0, 0.0]])
+    positives = torch.tensor([[1.0, 0.0]])
+    pool = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    mask = torch.tensor([[True, True, False]])
+    d_near, d_far = 0.0, math.sqrt(2.0)
+    margin = 1.5
+    hardest = batched_lazy_triplet_loss(anchors, positives, pool, mask, margin)
+    mean = batched_lazy_triplet_loss(anchors, positives, pool, mask, margin, hardest=False)
+    assert float(hardest) == pytest.approx(margin - d_near, abs=1e-3)
+    assert float(mean) == pytest.approx(((margin - d_near) + (margin - d_far)) / 2, abs=1e-3)
+
+
+def test_hard_negative_schedule_switches_at_the_configured_epoch() -> None:
+    from pnpgap.training.config import ConfigError, LossConfig
+
+    assert LossConfig().mean_negative_epochs == 0
+    with pytest.raises(ConfigError):
+        LossConfig(mean_negative_epochs=-1)
