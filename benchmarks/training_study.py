@@ -62,7 +62,9 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("lr-3e-4", ("train.lr=0.0003",), setting="learning rate"),
     Variant("lr-3e-3", ("train.lr=0.003",), setting="learning rate"),
     Variant("negatives-4", ("loss.pool_negatives=4",), setting="negatives"),
-    Variant("schedule-mean-10", ("loss.mean_negative_epochs=10",), setting="hard-negative schedule"),
+    Variant(
+        "schedule-mean-10", ("loss.mean_negative_epochs=10",), setting="hard-negative schedule"
+    ),
     Variant("rotation-none", ("data.rotation=none",), setting="rotation"),
     Variant("points-4096", ("data.num_points=4096",), setting="points"),
     Variant("points-10000", ("data.num_points=10000",), setting="points"),
@@ -168,21 +170,22 @@ def score_checkpoint(checkpoint: Path, val_root: Path) -> list[FieldScores]:
         is_headland = np.isin(sequence.segments[queries], list(headland_labels))
         similarity = np.einsum("ij,ij->i", descriptors[queries], descriptors[top1])
 
-        def rate(mask: npt.NDArray[np.bool_]) -> float:
-            return float(correct[mask].mean()) if mask.any() else float("nan")
-
         scores.append(
             FieldScores(
                 field=folder.name,
                 recall_at_1=float(result.recall_at_1),
-                row_recall_at_1=rate(~is_headland),
-                headland_recall_at_1=rate(is_headland),
+                row_recall_at_1=_rate(correct, ~is_headland),
+                headland_recall_at_1=_rate(correct, is_headland),
                 row_queries=int((~is_headland).sum()),
                 headland_queries=int(is_headland.sum()),
                 similarity_auc=similarity_auc(similarity, correct),
             )
         )
     return scores
+
+
+def _rate(correct: npt.NDArray[np.bool_], mask: npt.NDArray[np.bool_]) -> float:
+    return float(correct[mask].mean()) if mask.any() else float("nan")
 
 
 def _training_seconds(out: Path) -> float:
