@@ -154,7 +154,9 @@ def _preprocess_finite_float32(
         return None
     # NaN or inf anywhere (extra columns included) makes the sum non-finite; so can an
     # overflow of finite values, which the general path then sorts out exactly.
-    if not np.isfinite(np.add.reduce(points.reshape(-1))):
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = np.add.reduce(points.reshape(-1))
+    if not np.isfinite(total):
         return None
     count = points.shape[0]
     rows: npt.NDArray[np.int64] | None = None
