@@ -7,23 +7,17 @@ module's docstring for the layout and the crash-safety argument.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import logging
 import os
 import re
 import shutil
 import stat
-import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import numpy.typing as npt
-
-from ._index_npz import check_npz
 from .atomic import write_bytes_atomic
 from .contract import METRIC
 from .errors import IndexMismatchError
@@ -40,14 +34,12 @@ __all__ = [
     "check_faiss_name_free",
     "copy_model_beside",
     "encode_ids",
-    "encode_metadata",
     "fsync_dir",
     "generation_pattern",
     "is_database_manifest",
     "link_current_faiss",
     "map_model_path",
     "parse_ids",
-    "parse_metadata",
     "read_data_files",
     "read_manifest",
     "read_regular_file",
@@ -61,8 +53,9 @@ logger = logging.getLogger(__name__)
 
 DATABASE_KIND = "pnpgap-place-database"
 # 2: place ids as JSON lines (1: plain lines, which a Unicode line break inside an id split)
-FORMAT_VERSION = 2
-READABLE_FORMAT_VERSIONS = (1, 2)
+# 3: the metadata holds an orientation per place (quaternion; older formats: positions only)
+FORMAT_VERSION = 3
+READABLE_FORMAT_VERSIONS = (1, 2, 3)
 MAX_MANIFEST_BYTES = 1 << 20  # a manifest is ~2 KB; anything this large is not one
 _MAX_DESCRIPTOR_DIM = 1 << 16
 # Stage-2 settings size per-place buffers before any data file is read
@@ -476,31 +469,6 @@ def read_data_files(
             os.close(fd)
 
 
-def parse_metadata(
-    path: Path, data: bytes, count: int
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.int32]]:
-    check_npz(
-        path,
-        data,
-        {"poses": ("f", (count, 3)), "timestamps": ("f", (count,)), "segments": ("iu", (count,))},
-    )
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as archive:
-            arrays = {name: archive[name] for name in ("poses", "timestamps", "segments")}
-    except (ValueError, OSError, KeyError, EOFError, zipfile.BadZipFile) as err:
-        raise IndexMismatchError(f"{path}: not a readable metadata archive ({err})") from err
-    segments = arrays["segments"]
-    if segments.size and (
-        int(segments.min()) < np.iinfo(np.int32).min or int(segments.max()) > np.iinfo(np.int32).max
-    ):
-        raise IndexMismatchError(f"{path}: segments do not fit 32-bit integers")
-    return (
-        arrays["poses"].astype(np.float64),
-        arrays["timestamps"].astype(np.float64),
-        segments.astype(np.int32),
-    )
-
-
 def encode_ids(ids: list[str]) -> bytes:
     """Place ids as JSON lines, ASCII only (format 2).
 
@@ -566,14 +534,3 @@ def _one_json_string(line: str) -> bool:
         return isinstance(json.loads(line), str)
     except (ValueError, RecursionError):
         return False
-
-
-def encode_metadata(
-    poses: npt.NDArray[np.float64],
-    timestamps: npt.NDArray[np.float64],
-    segments: npt.NDArray[np.int32],
-) -> bytes:
-    """The per-place metadata as an uncompressed NPZ (plain arrays, readable without pickle)."""
-    buffer = io.BytesIO()
-    np.savez(buffer, poses=poses, timestamps=timestamps, segments=segments)
-    return buffer.getvalue()

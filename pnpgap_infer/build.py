@@ -25,7 +25,7 @@ import numpy.typing as npt
 from .errors import DatasetError, IndexMismatchError, PnpgapError, ScanFormatError
 from .index import IndexSpec, PlaceDatabase, manifest_path_for
 from .io.sources import ScanItem, count_scans, expand_sources, iter_scans
-from .poses import Poses, read_poses
+from .poses import Poses, quaternions_of, read_poses
 from .preprocess import preprocess_scan
 from .progress import track
 from .recognizer import PlaceRecognizer
@@ -96,7 +96,8 @@ def build_database(
         poses: a pose file (see :func:`pnpgap_infer.poses.read_poses`): one "x y z" or KITTI
             3x4 line per scan of ``sources``, in order, or a TUM trajectory (``t x y z qx qy
             qz qw``) interpolated at each scan's timestamp (bags; files without a timestamp
-            then need one TUM line each, in order). The database stores the positions.
+            then need one TUM line each, in order). The database stores the positions and,
+            from KITTI and TUM files, the orientations.
         format: reader name overriding file extensions (``bin``, ``npy``, ``pcd``, ``ply``).
         topic: the bags' PointCloud2 topic (default: the only one).
         index_spec: FAISS index of a new database (default exact flat).
@@ -319,21 +320,26 @@ _LINE = {"xyz": "'x y z'", "kitti": "KITTI 3x4", "tum": "TUM"}
 
 
 def _pose(trajectory: Poses | None, number: int, item: ScanItem) -> npt.NDArray[np.float64]:
-    """The stored (3,) position of the ``number``-th scan; NaN where unknown."""
+    """The stored (7,) ``x y z qx qy qz qw`` of the ``number``-th scan; NaN where unknown
+    (the quaternion is NaN for "x y z" files, which have no orientation)."""
     if trajectory is None:
-        return np.full(3, np.nan)
+        return np.full(7, np.nan)
     if trajectory.format == "tum" and item.timestamp is not None:
-        positions, _ = trajectory.at_times([item.timestamp])
+        positions, rotations = trajectory.at_times([item.timestamp])
         if not np.isfinite(positions).all():
             logger.warning(
                 "%s: time %.6f s is outside the TUM trajectory; its pose is stored as unknown",
                 item.scan_id,
                 item.timestamp,
             )
-        return np.asarray(positions[0], dtype=np.float64)
+            return np.full(7, np.nan)
+        return np.concatenate([positions[0], quaternions_of(rotations)[0]])
     if number >= len(trajectory):
         raise DatasetError(
             f"{item.scan_id}: scan {number} has no timestamp and the TUM trajectory only "
             f"{len(trajectory)} lines; scans without timestamps need one TUM line each"
         )
-    return np.asarray(trajectory.positions[number], dtype=np.float64)
+    position = np.asarray(trajectory.positions[number], dtype=np.float64)
+    if trajectory.rotations is None:
+        return np.concatenate([position, np.full(4, np.nan)])
+    return np.concatenate([position, quaternions_of(trajectory.rotations[number])[0]])

@@ -11,8 +11,10 @@ manifest that names them::
                              a copy where symlinks are unavailable): ``faiss.read_index`` opens it
     map/index.g000007.faiss  the FAISS index (row r = the r-th added place)
     map/index.g000007.ids    place ids, one JSON string per line (ASCII; format 1: plain lines)
-    map/index.g000007.npz    poses (N, 3) float64, timestamps (N,) float64 seconds,
-                             segments (N,) int32 (NaN / INT32_MIN mean "not given"); no pickle
+    map/index.g000007.npz    positions (N, 3) and orientations (N, 4, quaternion qx qy qz
+                             qw) float64, timestamps (N,) float64 seconds, segments (N,)
+                             int32 (NaN / INT32_MIN mean "not given"); no pickle; see
+                             :mod:`pnpgap_infer._index_metadata`
     map/index.g000007.sig.npz  stage-2 data per place (see :mod:`pnpgap_infer.verify.store`)
     map/index.model.onnx     the model that made the descriptors, with its sidecar
     map/index.model.json     ``index.model.json``: a copied map loads with no ``--model``
@@ -52,13 +54,11 @@ from __future__ import annotations
 import json
 import logging
 import math
-import numbers
 import os
 import threading
 import time
 from collections.abc import Sequence
 from contextlib import suppress
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -74,13 +74,11 @@ from ._index_files import (
     check_faiss_name_free,
     copy_model_beside,
     encode_ids,
-    encode_metadata,
     fsync_dir,
     generation_pattern,
     link_current_faiss,
     map_model_path,
     parse_ids,
-    parse_metadata,
     read_data_files,
     read_manifest,
     remove_other_generations,
@@ -88,12 +86,21 @@ from ._index_files import (
     verification_of,
     write_durable,
 )
-from ._index_memory import NO_SEGMENT, MetadataColumns, ReadWriteLock, as_column
+from ._index_memory import ReadWriteLock, as_column
+from ._index_metadata import (
+    NO_SEGMENT,
+    MetadataColumns,
+    encode_metadata,
+    parse_metadata,
+    pose_columns,
+)
 from ._index_npz import check_npz
+from ._index_spec import INDEX_TYPES, IndexSpec
 from .contract import DESCRIPTOR_DIM, METRIC
 from .errors import ConcurrentWriteError, IndexMismatchError, ModelContractError
 from .hints import needs
 from .locking import DEFAULT_SAVE_LOCK_TIMEOUT_S, DatabaseLock
+from .match import Match
 from .verify.score import DEFAULT_CALIBRATION, ScoreCalibration
 from .verify.store import PlaceSignature, SignatureStore, VerificationSpec
 
@@ -111,12 +118,9 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-INDEX_TYPES = ("flat", "hnsw", "ivf")
 _EXTENSIONS = {"faiss": "faiss", "ids": "ids", "metadata": "npz", "signatures": "sig.npz"}
 _SINGLE_THREAD_MAX_PLACES = 200_000
 _LOAD_ATTEMPTS = 20  # a load retries when a commit deleted a file between manifest and open
-# Bounds on manifest values that size allocations before any data file is read
-_MAX_SPEC_VALUE = 1 << 20
 UNIT_NORM_TOLERANCE = 1e-3  # fp16 models give norms within ~1e-4; anything further is a bug
 _FAISS_HINT = needs("the place database", "faiss", packages=["faiss-cpu"])
 
@@ -128,112 +132,6 @@ def _faiss() -> Any:
     except ImportError as err:
         raise ImportError(_FAISS_HINT) from err
     return faiss
-
-
-@dataclass(frozen=True)
-class IndexSpec:
-    """Which FAISS index backs the database, and its tuning knobs.
-
-    Attributes:
-        index_type: ``"flat"`` (exact inner product, the default), ``"hnsw"`` (graph, fast
-            approximate search for large maps) or ``"ivf"`` (inverted lists; exact flat search
-            until ``ivf_train_size`` places exist, then trained once on them).
-        hnsw_m: HNSW neighbours per node.
-        hnsw_ef_construction: HNSW build-time beam width.
-        hnsw_ef_search: HNSW query-time beam width (recall vs speed).
-        ivf_nlist: IVF cells.
-        ivf_nprobe: IVF cells visited per query.
-    """
-
-    index_type: str = "flat"
-    hnsw_m: int = 32
-    hnsw_ef_construction: int = 80
-    hnsw_ef_search: int = 64
-    ivf_nlist: int = 64
-    ivf_nprobe: int = 8
-
-    def __post_init__(self) -> None:
-        if self.index_type not in INDEX_TYPES:
-            raise ValueError(
-                f"index_type must be one of {list(INDEX_TYPES)}, got {self.index_type!r}"
-            )
-        for name in ("hnsw_m", "hnsw_ef_construction", "hnsw_ef_search", "ivf_nlist", "ivf_nprobe"):
-            value = getattr(self, name)
-            # FAISS takes C ints: 32.5 or True would fail (or truncate) inside SWIG
-            if not isinstance(value, numbers.Integral) or isinstance(value, (bool, np.bool_)):
-                raise ValueError(f"{name} must be an integer, got {value!r}")
-            value = int(value)
-            object.__setattr__(self, name, value)
-            if not 1 <= value <= _MAX_SPEC_VALUE:
-                raise ValueError(f"{name} must be in 1..{_MAX_SPEC_VALUE}, got {value}")
-        if not 1 <= self.ivf_nprobe <= self.ivf_nlist:
-            raise ValueError(
-                f"ivf_nprobe must be in 1..ivf_nlist ({self.ivf_nlist}), got {self.ivf_nprobe}"
-            )
-
-    @property
-    def ivf_train_size(self) -> int:
-        """Places needed before the IVF quantiser is trained (FAISS asks for ~39 per cell)."""
-        return 39 * self.ivf_nlist
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict, as stored in the manifest."""
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> IndexSpec:
-        """Inverse of :meth:`to_dict`; an unknown key is an error naming it."""
-        unknown = sorted(set(values) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise ValueError(f"unknown index_spec key(s) {unknown}")
-        return cls(**values)
-
-
-@dataclass(frozen=True)
-class Match:
-    """One retrieved place.
-
-    Attributes:
-        rank: 0 for the best match.
-        row: the place's row in the database (order of addition).
-        scan_id: the place id given at ``add`` (or the row number as text).
-        similarity: inner product of the unit descriptors, in [-1, 1]; higher is more alike.
-        distance: L2 distance of the unit descriptors, ``sqrt(2 - 2 * similarity)``.
-        pose: the place's (x, y, z) in metres, if one was given.
-        timestamp: the place's time in seconds, if one was given.
-        segment: the place's segment label, if one was given.
-        score: the final score in [0, 1], higher meaning more likely the same place; a fixed
-            calibrated map of the descriptor similarity and, after stage 2, the Scan Context
-            distance (:mod:`pnpgap_infer.verify.score`), so it means the same in every database.
-        verified: stage 2 ran on this match and its score reached the verification threshold.
-        yaw_deg: yaw of the query sensor relative to the place sensor (stage 2), else None.
-        relative_pose: 4x4 float64 query sensor frame -> place sensor frame
-            (``p_place = T @ p_query``), from registration when places keep points, else None.
-        scan_context_distance: stage 2's Scan Context distance in [0, 1], else None.
-    """
-
-    rank: int
-    row: int
-    scan_id: str
-    similarity: float
-    distance: float
-    pose: tuple[float, float, float] | None
-    timestamp: float | None
-    segment: int | None
-    score: float = 0.0
-    verified: bool = False
-    yaw_deg: float | None = None
-    relative_pose: npt.NDArray[np.float64] | None = field(default=None, compare=False)
-    scan_context_distance: float | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (``pnpgap query --json``)."""
-        values = {name: getattr(self, name) for name in self.__dataclass_fields__}
-        values["pose"] = list(self.pose) if self.pose is not None else None
-        values["relative_pose"] = (
-            None if self.relative_pose is None else np.asarray(self.relative_pose).tolist()
-        )
-        return values
 
 
 def manifest_path_for(path: str | Path) -> Path:
@@ -348,7 +246,9 @@ class PlaceDatabase:
 
         Args:
             descriptors: (M, D) unit descriptors (a single (D,) is accepted too).
-            poses: (M, 3) x, y, z in metres; NaN rows mean "unknown".
+            poses: (M, 3) x, y, z in metres (no orientation), (M, 7) x y z qx qy qz qw, or
+                (M, 4, 4) / (M, 3, 4) sensor-to-map pose matrices (position and
+                orientation); NaN rows mean "unknown", a NaN quaternion "no orientation".
             timestamps: (M,) seconds; NaN means "unknown".
             scan_ids: M unique ids without line breaks; ``None`` entries become the row number.
             segments: (M,) integer segment labels.
@@ -357,11 +257,13 @@ class PlaceDatabase:
 
         Raises:
             ModelContractError: wrong dimension, non-finite or non-unit descriptors.
+            PoseError: poses of another shape, or a matrix or quaternion that is not a
+                rotation (a ``ValueError`` too).
             ValueError: metadata of the wrong length/shape, or a duplicate/invalid id.
         """
         vectors = self.check_descriptors(descriptors)
         count = len(vectors)
-        pose_array = as_column(poses, count, (count, 3), np.float64, "poses", np.nan)
+        position_array, orientation_array = pose_columns(poses, count)
         time_array = as_column(timestamps, count, (count,), np.float64, "timestamps", np.nan)
         if segments is None:
             segment_array = np.full(count, NO_SEGMENT, dtype=np.int32)
@@ -387,7 +289,7 @@ class PlaceDatabase:
             ]
             self._check_new_ids(ids)
             self._add_vectors(vectors)
-            self._columns.append(pose_array, time_array, segment_array)
+            self._columns.append(position_array, orientation_array, time_array, segment_array)
             if self._signatures is not None:
                 self._signatures.append(list(signatures) if signatures else [None] * count)
             self._ids.extend(ids)
@@ -585,7 +487,8 @@ class PlaceDatabase:
     def match_at(self, row: int, similarity: float, *, rank: int = 0) -> Match:
         """The :class:`Match` of a stored row with the given similarity (stage-1 score)."""
         with self._lock.read():
-            pose = self._columns.poses[row]
+            pose = self._columns.positions[row]
+            place_pose = self._columns.pose_matrix(row)
             stamp = float(self._columns.timestamps[row])
             segment = int(self._columns.segments[row])
             scan_id = self._ids[row]
@@ -599,7 +502,25 @@ class PlaceDatabase:
             timestamp=None if math.isnan(stamp) else stamp,
             segment=None if segment == NO_SEGMENT else segment,
             score=self.score_calibration.stage1(similarity),
+            place_pose=place_pose,
         )
+
+    def place_pose(self, row: int) -> npt.NDArray[np.float64] | None:
+        """(4, 4) map pose of a stored place, or ``None`` without position and orientation."""
+        with self._lock.read():
+            if not 0 <= row < self._columns.count:
+                raise IndexError(f"row {row} is not in the database ({self._columns.count} places)")
+            return self._columns.pose_matrix(row)
+
+    def place_poses(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Copies of every place's position (N, 3) and quaternion qx qy qz qw (N, 4); NaN rows:
+        unknown."""
+        with self._lock.read():
+            count = self._columns.count
+            return (
+                self._columns.positions[:count].copy(),
+                self._columns.orientations[:count].copy(),
+            )
 
     def stage2_contexts(
         self, rows: npt.ArrayLike
@@ -830,15 +751,10 @@ class PlaceDatabase:
         self.close()
 
     def _payloads(self) -> dict[str, bytes]:
-        count = self._columns.count
         payloads = {
             "faiss": _faiss().serialize_index(self._index).tobytes(),
             "ids": encode_ids(self._ids),
-            "metadata": encode_metadata(
-                self._columns.poses[:count],
-                self._columns.timestamps[:count],
-                self._columns.segments[:count],
-            ),
+            "metadata": encode_metadata(self._columns),
         }
         if self._signatures is not None:
             payloads["signatures"] = self._signatures.encode()
@@ -987,8 +903,11 @@ class PlaceDatabase:
             count,
             int(manifest["format_version"]),
         )
-        poses, timestamps, segments = parse_metadata(
-            manifest_path.parent / files["metadata"]["name"], payloads["metadata"], count
+        columns = parse_metadata(
+            manifest_path.parent / files["metadata"]["name"],
+            payloads["metadata"],
+            count,
+            int(manifest["format_version"]),
         )
         signatures: SignatureStore | None = None
         if self._signatures is not None:
@@ -1009,8 +928,7 @@ class PlaceDatabase:
         self._index = index
         self._ids = ids
         self._rows = {scan_id: row for row, scan_id in enumerate(ids)}
-        self._columns = MetadataColumns(max(count, 1024))
-        self._columns.append(poses, timestamps, segments)
+        self._columns = columns
         self._signatures = signatures
         self._generation = int(manifest["generation"])
         self.path = manifest_path.with_suffix(".faiss")

@@ -40,6 +40,7 @@ from .errors import IndexMismatchError, ModelFileError
 from .index import IndexSpec, Match, PlaceDatabase, manifest_path_for, map_model_file
 from .preprocess import preprocess_scan
 from .runtime import DescriptorModel
+from .se3 import pose_parts
 from .verify.registration import register_scans
 from .verify.scan_context import normalize_columns, scan_context_distances
 from .verify.score import ScoreCalibration, calibration_of
@@ -261,19 +262,20 @@ class PlaceRecognizer:
 
         Args:
             points: the scan in its sensor frame.
-            pose: the sensor's position: (x, y, z), or a 4x4 / 3x4 pose matrix (its
-                translation is stored).
+            pose: the sensor's map pose: a 4x4 / 3x4 sensor-to-map matrix or 7 numbers
+                ``x y z qx qy qz qw`` (position and orientation are stored), or a position
+                (x, y, z) only.
             timestamp: seconds. scan_id: a unique id (default the row). segment: a label.
 
         Raises:
-            ScanFormatError, EmptyScanError: bad scan. ValueError: duplicate ``scan_id`` or
-            malformed pose.
+            ScanFormatError, EmptyScanError: bad scan. PoseError: malformed pose.
+            ValueError: duplicate ``scan_id``.
         """
         source = scan_id or "scan"
         descriptor, signature = self._scan_features(points, source, with_signature=self.verifies)
         return self.add_descriptors(
             descriptor[np.newaxis],
-            poses=None if pose is None else _position(pose)[np.newaxis],
+            poses=None if pose is None else _pose_row(pose),
             timestamps=None if timestamp is None else [timestamp],
             scan_ids=None if scan_id is None else [scan_id],
             segments=None if segment is None else [segment],
@@ -322,7 +324,7 @@ class PlaceRecognizer:
             raise ValueError(f"add_descriptor takes one (D,) descriptor, got shape {vector.shape}")
         return self.add_descriptors(
             vector[np.newaxis],
-            poses=None if pose is None else _position(pose)[np.newaxis],
+            poses=None if pose is None else _pose_row(pose),
             timestamps=None if timestamp is None else [timestamp],
             scan_ids=None if scan_id is None else [scan_id],
             segments=None if segment is None else [segment],
@@ -547,13 +549,15 @@ class PlaceRecognizer:
 
 
 def _position(pose: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """(x, y, z) of a position or the translation of a 4x4 / 3x4 pose matrix."""
-    array = np.asarray(pose, dtype=np.float64)
-    if array.shape in ((4, 4), (3, 4)):
-        return np.ascontiguousarray(array[:3, 3])
-    if array.size == 3:
-        return array.reshape(3)
-    raise ValueError(f"pose must be (x, y, z) or a 4x4 / 3x4 pose matrix, got shape {array.shape}")
+    """(x, y, z) of a position, of ``x y z qx qy qz qw`` or of a 4x4 / 3x4 pose matrix."""
+    return pose_parts(pose)[0]
+
+
+def _pose_row(pose: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """One place's pose as the database's (1, 7) ``x y z qx qy qz qw`` row (NaN quaternion
+    for a position only)."""
+    position, quaternion = pose_parts(pose)
+    return np.concatenate([position, quaternion])[np.newaxis]
 
 
 def _names(scan_ids: Sequence[str | None] | None, count: int) -> list[str]:

@@ -11,6 +11,9 @@ numbers. Quaternions are canonical (``qw >= 0``), so one rotation has one stored
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 
@@ -19,6 +22,8 @@ from .poses import quaternions_of, rotations_of
 
 __all__ = [
     "NO_ORIENTATION",
+    "LoopClosureEdge",
+    "compose_loop_closure",
     "has_orientation",
     "matrix_to_position_quaternion",
     "pose_parts",
@@ -125,28 +130,140 @@ def pose_parts(
     """Position and quaternion of one pose as a caller gives it.
 
     Accepted: a position ``(x, y, z)`` (the quaternion is NaN: no orientation), a 4x4 or 3x4
-    pose matrix, or 7 numbers ``x y z qx qy qz qw``.
+    pose matrix, or 7 numbers ``x y z qx qy qz qw``. All NaN means an unknown pose (the
+    database's convention): NaN position and quaternion.
 
     Returns:
         ``(position (3,), quaternion (4,))`` float64.
 
     Raises:
-        PoseError: another shape, or a bad matrix or quaternion (see the two conversions).
+        PoseError: another shape, some but not all values non-finite, or a bad matrix or
+            quaternion (see the two conversions).
     """
     array = np.asarray(pose, dtype=np.float64)
-    if array.shape in ((4, 4), (3, 4)):
-        return matrix_to_position_quaternion(array, what=what)
+    if array.size == 3:
+        array = array.reshape(3)
+    if array.shape not in ((3,), (7,), (4, 4), (3, 4)):
+        raise PoseError(
+            f"{what}: expected (x, y, z), x y z qx qy qz qw or a 4x4 / 3x4 pose matrix, "
+            f"found shape {array.shape}"
+        )
+    if np.isnan(array).all():
+        return np.full(3, np.nan), NO_ORIENTATION.copy()
     if array.shape == (3,):
         if not np.isfinite(array).all():
             raise PoseError(f"{what}: position must be finite, found {array.tolist()}")
         return array.copy(), NO_ORIENTATION.copy()
     if array.shape == (7,):
-        matrix = position_quaternion_to_matrix(array[:3], array[3:], what=what)
-        return matrix_to_position_quaternion(matrix, what=what)
-    raise PoseError(
-        f"{what}: expected (x, y, z), x y z qx qy qz qw or a 4x4 / 3x4 pose matrix, "
-        f"found shape {array.shape}"
+        position_quaternion_to_matrix(array[:3], array[3:], what=what)  # checks both parts
+        # The quaternion is kept as given (normalised, qw >= 0): a matrix round trip would
+        # change its last bits.
+        unit = array[3:] / np.linalg.norm(array[3:])
+        return array[:3].copy(), -unit if unit[3] < 0 else unit
+    return matrix_to_position_quaternion(array, what=what)
+
+
+@dataclass(frozen=True)
+class LoopClosureEdge:
+    """A loop closure composed with the poses of its two ends (:func:`compose_loop_closure`).
+
+    Attributes:
+        relative_pose: (4, 4) the measurement, query sensor -> place sensor.
+        place_pose: (4, 4) the stored place's map pose.
+        implied_query_pose: (4, 4) where the closure puts the query sensor in the map,
+            ``place_pose @ relative_pose``.
+        query_pose: (4, 4) the query's own (odometry) pose, or ``None``.
+        correction: (4, 4) ``implied_query_pose @ inv(query_pose)``: the transform that moves
+            the odometry estimate onto the closure (the drift), or ``None``.
+        translation_error_m: length of the correction's translation, or ``None``.
+        rotation_error_deg: angle of the correction's rotation, or ``None``.
+    """
+
+    relative_pose: npt.NDArray[np.float64] = field(compare=False)
+    place_pose: npt.NDArray[np.float64] = field(compare=False)
+    implied_query_pose: npt.NDArray[np.float64] = field(compare=False)
+    query_pose: npt.NDArray[np.float64] | None = field(default=None, compare=False)
+    correction: npt.NDArray[np.float64] | None = field(default=None, compare=False)
+    translation_error_m: float | None = None
+    rotation_error_deg: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (matrices as nested lists)."""
+
+        def listed(matrix: npt.NDArray[np.float64] | None) -> list[Any] | None:
+            return None if matrix is None else np.asarray(matrix).tolist()
+
+        return {
+            "relative_pose": listed(self.relative_pose),
+            "place_pose": listed(self.place_pose),
+            "implied_query_pose": listed(self.implied_query_pose),
+            "query_pose": listed(self.query_pose),
+            "correction": listed(self.correction),
+            "translation_error_m": self.translation_error_m,
+            "rotation_error_deg": self.rotation_error_deg,
+        }
+
+
+def compose_loop_closure(
+    place_pose: npt.ArrayLike,
+    relative_pose: npt.ArrayLike,
+    query_pose: npt.ArrayLike | None = None,
+) -> LoopClosureEdge:
+    """Compose a match's relative pose with the stored place pose (and the query's odometry).
+
+    Frames: every pose maps its sensor's coordinates to the map, ``p_map = P @ p_sensor``;
+    ``relative_pose`` ``T`` maps query sensor coordinates to place sensor coordinates,
+    ``p_place = T @ p_query`` (``Match.relative_pose``). Hence the query sensor's map pose
+    implied by the closure is ``P_place @ T``, and ``T`` is exactly the g2o / GTSAM
+    ``BetweenFactor`` measurement ``inv(X_place) @ X_query`` from the place vertex to the
+    query vertex (``EDGE_SE3:QUAT place query T``). With the query's own pose ``Q`` from
+    odometry, ``correction = P_place @ T @ inv(Q)`` is the map-frame transform that moves
+    ``Q`` onto the closure; its size is the drift the closure reveals.
+
+    Args:
+        place_pose: (4, 4) / (3, 4) the place's stored pose (``Match.place_pose``).
+        relative_pose: (4, 4) / (3, 4) query sensor -> place sensor.
+        query_pose: (4, 4) / (3, 4) the query's odometry pose, or ``None``.
+
+    Raises:
+        PoseError: a matrix that is not a rigid transform (the argument is named).
+    """
+    place = _rigid(place_pose, "place_pose")
+    relative = _rigid(relative_pose, "relative_pose")
+    implied = place @ relative
+    if query_pose is None:
+        return LoopClosureEdge(relative, place, implied)
+    query = _rigid(query_pose, "query_pose")
+    correction = implied @ _inverse(query)
+    cosine = (np.trace(correction[:3, :3]) - 1.0) / 2.0
+    return LoopClosureEdge(
+        relative,
+        place,
+        implied,
+        query,
+        correction,
+        translation_error_m=float(np.linalg.norm(correction[:3, 3])),
+        rotation_error_deg=float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))),
     )
+
+
+def _rigid(matrix: npt.ArrayLike, what: str) -> npt.NDArray[np.float64]:
+    """A checked (4, 4) copy of one 4x4 / 3x4 rigid transform."""
+    array = np.asarray(matrix, dtype=np.float64)
+    if array.shape not in ((4, 4), (3, 4)):
+        raise PoseError(f"{what}: expected a 4x4 or 3x4 pose matrix, found shape {array.shape}")
+    _check_matrices(array[np.newaxis], what)
+    out = np.eye(4)
+    out[:3] = array[:3]
+    return out
+
+
+def _inverse(matrix: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Inverse of a rigid transform (transpose of the rotation, exact up to rounding)."""
+    out = np.eye(4)
+    out[:3, :3] = matrix[:3, :3].T
+    out[:3, 3] = -matrix[:3, :3].T @ matrix[:3, 3]
+    return out
 
 
 def _check_matrices(stack: npt.NDArray[np.float64], what: str) -> None:

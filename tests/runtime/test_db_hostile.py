@@ -93,6 +93,9 @@ def test_format_1_databases_still_load(tmp_path: Path) -> None:
     facts["format_version"] = 1
     manifest.write_text(json.dumps(facts))
     rewrite(manifest, "ids", b"first\nsecond\nthird\n")
+    # Formats 1 and 2 keep positions only (no orientations array).
+    arrays = {"poses": np.zeros((3, 3)), "timestamps": np.zeros(3), "segments": np.zeros(3, "i4")}
+    rewrite(manifest, "metadata", _npz(arrays))
     assert PlaceDatabase.load(manifest).scan_ids == ("first", "second", "third")
 
 
@@ -101,7 +104,7 @@ def test_newer_format_is_refused_by_version(tmp_path: Path) -> None:
     facts = manifest_of(manifest)
     facts["format_version"] = 99
     manifest.write_text(json.dumps(facts))
-    with pytest.raises(IndexMismatchError, match=r"format_version 99.*reads \[1, 2\]"):
+    with pytest.raises(IndexMismatchError, match=r"format_version 99.*reads \[1, 2, 3\]"):
         PlaceDatabase.load(manifest)
 
 
@@ -162,7 +165,12 @@ def test_npz_zip_bomb_is_refused_unread(tmp_path: Path) -> None:
     manifest = saved(tmp_path, 4)
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-        for name, shape in (("poses", (4, 3)), ("timestamps", (4,)), ("segments", (4,))):
+        for name, shape in (
+            ("poses", (4, 3)),
+            ("orientations", (4, 4)),
+            ("timestamps", (4,)),
+            ("segments", (4,)),
+        ):
             member = io.BytesIO()
             np.lib.format.write_array(member, np.zeros(shape))
             archive.writestr(f"{name}.npy", member.getvalue() + bytes(50_000_000))
@@ -179,7 +187,11 @@ def test_npy_header_claiming_a_huge_array_is_refused(tmp_path: Path) -> None:
     manifest = saved(tmp_path, 4)
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w") as archive:
-        for name, array in (("poses", np.zeros((4, 3))), ("segments", np.zeros(4, np.int32))):
+        for name, array in (
+            ("poses", np.zeros((4, 3))),
+            ("orientations", np.zeros((4, 4))),
+            ("segments", np.zeros(4, np.int32)),
+        ):
             member = io.BytesIO()
             np.lib.format.write_array(member, array)
             archive.writestr(f"{name}.npy", member.getvalue())
@@ -347,6 +359,7 @@ def _npz(arrays: dict[str, npt.NDArray[Any]]) -> bytes:
             _npz(
                 {
                     "poses": np.full((5, 3), "x"),
+                    "orientations": np.full((5, 4), np.nan),
                     "timestamps": np.zeros(5),
                     "segments": np.zeros(5, np.int32),
                 }
@@ -357,6 +370,7 @@ def _npz(arrays: dict[str, npt.NDArray[Any]]) -> bytes:
             _npz(
                 {
                     "poses": np.zeros((5, 3)),
+                    "orientations": np.full((5, 4), np.nan),
                     "timestamps": np.array(["1.0"] * 5),
                     "segments": np.zeros(5, np.int32),
                 }
@@ -364,13 +378,21 @@ def _npz(arrays: dict[str, npt.NDArray[Any]]) -> bytes:
             "expected floats",
         ),
         (
-            _npz({"poses": np.zeros((5, 3)), "timestamps": np.zeros(5), "segments": np.zeros(5)}),
+            _npz(
+                {
+                    "poses": np.zeros((5, 3)),
+                    "orientations": np.full((5, 4), np.nan),
+                    "timestamps": np.zeros(5),
+                    "segments": np.zeros(5),
+                }
+            ),
             "expected integers",
         ),
         (
             _npz(
                 {
                     "poses": np.zeros((4, 3)),
+                    "orientations": np.full((5, 4), np.nan),
                     "timestamps": np.zeros(5),
                     "segments": np.zeros(5, np.int32),
                 }

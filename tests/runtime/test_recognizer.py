@@ -16,6 +16,7 @@ from pnpgap_infer.errors import (
     IndexMismatchError,
     ModelContractError,
     ModelFileError,
+    PoseError,
     ScanFormatError,
 )
 from pnpgap_infer.index import IndexSpec, PlaceDatabase
@@ -167,7 +168,7 @@ def test_loop_closure_excludes_recent_frames_and_seconds(recognizer: PlaceRecogn
     assert sorted(m.row for m in near) == [1, 2, 3]
     assert recognizer.query(revisit, k=10, min_similarity=0.999999)[0].row == 9
     assert all(m.score >= 0.9 for m in recognizer.query(revisit, k=10, min_score=0.9))
-    with pytest.raises(ValueError, match="pose must be"):
+    with pytest.raises(PoseError, match=r"pose: expected \(x, y, z\)"):
         recognizer.add(clouds[0], pose=(1.0, 2.0))
 
 
