@@ -141,18 +141,19 @@ def pose_columns(
     if count == 1 and array.shape in ((3,), (7,), (4, 4), (3, 4)):
         array = array[np.newaxis]
     if array.shape in ((count, 4, 4), (count, 3, 4)):
-        known = np.isfinite(array).all(axis=(1, 2))
-        if known.any():
-            positions[known], orientations[known] = matrix_to_position_quaternion(
-                array[known], what="poses"
-            )
+        known = np.asarray(np.isfinite(array).all(axis=(1, 2)))
+        # Unknown rows become identity for the conversion, so an error names the caller's row.
+        filled = np.where(known[:, None, None], array, np.eye(4)[: array.shape[1]])
+        positions, orientations = matrix_to_position_quaternion(filled, what="poses")
+        positions[~known] = np.nan
+        orientations[~known] = np.nan
         return positions, orientations
     if array.shape == (count, 3) or (array.ndim == 1 and array.size == 3 * count):
         return array.reshape(count, 3).copy(), orientations
     if array.shape == (count, 7):
         positions = array[:, :3].copy()
         quats = array[:, 3:]
-        known = np.isfinite(quats).all(axis=1)
+        known = np.asarray(np.isfinite(quats).all(axis=1))
         if known.any():
             rows = np.flatnonzero(known)
             norms = np.linalg.norm(quats[known], axis=1)

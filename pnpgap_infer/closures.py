@@ -13,7 +13,9 @@ Which measurement ``T`` comes from is stated per closure in ``pose_source``:
 - ``"none"``: identity, neither yaw nor poses.
 
 Vertex ids in the g2o file are database rows, so closures to places of an earlier map use the
-same ids as that map's rows.
+same ids as that map's rows; such places get their ``VERTEX_SE3:QUAT`` from the pose the map
+stores (position and orientation) when it has one. Frames as in
+:func:`pnpgap_infer.se3.compose_loop_closure`.
 """
 
 from __future__ import annotations
@@ -30,8 +32,9 @@ import numpy as np
 import numpy.typing as npt
 
 from .atomic import write_text_atomic
-from .index import Match
+from .match import Match
 from .poses import quaternions_of
+from .se3 import compose_loop_closure
 from .verify.registration import yaw_transform
 
 __all__ = [
@@ -139,10 +142,33 @@ def relative_pose_of(
     return np.eye(4), "none"
 
 
-def write_closures_json(path: str | Path, closures: Sequence[Closure], **facts: Any) -> Path:
-    """Write ``{"closures": [...], **facts}`` atomically; returns the path."""
+def write_closures_json(
+    path: str | Path,
+    closures: Sequence[Closure],
+    place_poses: dict[int, npt.NDArray[np.float64]] | None = None,
+    **facts: Any,
+) -> Path:
+    """Write ``{"closures": [...], **facts}`` atomically; returns the path.
+
+    Args:
+        path: the JSON file.
+        closures: the accepted closures.
+        place_poses: database row -> (4, 4) map pose of places whose full pose is known; a
+            closure to one also gets ``place_pose`` and the ``implied_query_pose``
+            (``place_pose @ relative_pose``), else both are ``None``.
+        facts: other top-level keys.
+    """
     path = Path(path)
-    payload = {**facts, "closures": [closure.to_dict() for closure in closures]}
+    table = place_poses or {}
+    entries = []
+    for closure in closures:
+        entry = closure.to_dict()
+        place = table.get(closure.place_row)
+        edge = None if place is None else compose_loop_closure(place, closure.relative_pose)
+        entry["place_pose"] = None if edge is None else edge.place_pose.tolist()
+        entry["implied_query_pose"] = None if edge is None else edge.implied_query_pose.tolist()
+        entries.append(entry)
+    payload = {**facts, "closures": entries}
     write_text_atomic(path, json.dumps(payload, indent=2, allow_nan=False) + "\n")
     return path
 
@@ -163,6 +189,7 @@ def _information(source: str) -> str:
 def g2o_text(
     closures: Sequence[Closure],
     poses: dict[int, npt.NDArray[np.float64]] | None = None,
+    map_poses: dict[int, npt.NDArray[np.float64]] | None = None,
 ) -> str:
     """A g2o file: ``VERTEX_SE3:QUAT`` and odometry edges for the known poses, then closures.
 
@@ -170,12 +197,21 @@ def g2o_text(
         closures: the accepted closures (``EDGE_SE3:QUAT place_row query_row T``).
         poses: database row -> (4, 4) world pose of the scans with a known pose; consecutive
             rows get an odometry edge, so the file is a whole pose graph.
+        map_poses: database row -> (4, 4) stored pose of places from an earlier map (a
+            vertex each, no odometry edge: the two runs were not driven as one); rows in
+            ``poses`` take those.
     """
     lines: list[str] = []
     table = poses or {}
     known = sorted(row for row, pose in table.items() if np.isfinite(pose).all())
-    for row in known:
-        lines.append(f"VERTEX_SE3:QUAT {row} {_se3_fields(table[row])}")
+    stored = {
+        row: pose
+        for row, pose in (map_poses or {}).items()
+        if row not in table and np.isfinite(pose).all()
+    }
+    vertices = {**stored, **{row: table[row] for row in known}}
+    for row in sorted(vertices):
+        lines.append(f"VERTEX_SE3:QUAT {row} {_se3_fields(vertices[row])}")
     for a, b in pairwise(known):
         if b == a + 1:
             step = np.linalg.inv(table[a]) @ table[b]
@@ -192,10 +228,11 @@ def write_closures_g2o(
     path: str | Path,
     closures: Sequence[Closure],
     poses: dict[int, npt.NDArray[np.float64]] | None = None,
+    map_poses: dict[int, npt.NDArray[np.float64]] | None = None,
 ) -> Path:
     """Write :func:`g2o_text` atomically; returns the path."""
     path = Path(path)
-    write_text_atomic(path, g2o_text(closures, poses))
+    write_text_atomic(path, g2o_text(closures, poses, map_poses))
     return path
 
 

@@ -8,10 +8,10 @@
         if closure is not None:
             ...  # closure.place_row, closure.relative_pose (query -> place sensor)
 
-The place database stores positions only, so the detector keeps each scan's full SE(3) pose
-itself (``poses``, database row -> 4x4) to compose relative poses and to write the TUM and g2o
-files. Places of a map loaded from disk have their stored position and an unknown orientation,
-taken as identity when a closure to them is composed.
+The detector keeps each scan's SE(3) pose of this run (``poses``, database row -> 4x4) for the
+TUM and g2o files; places of a map loaded from disk have the pose the database stores (position
+and orientation), and a place stored with a position only is taken with identity orientation
+when a closure to it is composed.
 """
 
 from __future__ import annotations
@@ -121,10 +121,14 @@ class ClosureDetector:
         return closure
 
     def place_pose(self, row: int) -> npt.NDArray[np.float64] | None:
-        """(4, 4) world pose of a place: this run's full pose, else its stored position."""
+        """(4, 4) world pose of a place: this run's pose, else the stored full pose, else its
+        stored position with identity orientation."""
         known = self.poses.get(row)
         if known is not None:
             return known
+        full = self.recognizer.database.place_pose(row)
+        if full is not None:
+            return full
         stored = self.recognizer.database.match_at(row, 1.0).pose
         if stored is None or not np.isfinite(stored).all():
             return None

@@ -56,12 +56,15 @@ class Match:
     place_pose: npt.NDArray[np.float64] | None = field(default=None, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (``pnpgap query --json``)."""
+        """JSON-ready dict (``pnpgap query --json``), with ``implied_query_pose`` (the query
+        sensor's map pose by this match, :meth:`loop_closure`) or ``None``."""
         values = {name: getattr(self, name) for name in self.__dataclass_fields__}
         values["pose"] = list(self.pose) if self.pose is not None else None
         for name in ("relative_pose", "place_pose"):
             matrix = getattr(self, name)
             values[name] = None if matrix is None else np.asarray(matrix).tolist()
+        edge = self.loop_closure()
+        values["implied_query_pose"] = None if edge is None else edge.implied_query_pose.tolist()
         return values
 
     def loop_closure(self, query_pose: npt.ArrayLike | None = None) -> LoopClosureEdge | None:

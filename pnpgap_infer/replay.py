@@ -13,8 +13,9 @@ accepted closures are written for a pose-graph back end:
 
 Poses come from a pose file (``x y z`` or KITTI 3x4 lines, one per scan, or a TUM trajectory
 interpolated at the scan stamps) or from a bag's odometry (or ``/tf``) topic, interpolated
-likewise. They
-are kept as full SE(3) in the replay (the database itself stores positions).
+likewise. The map stores them as full SE(3) (position and orientation), so a replay appended
+to a map composes closures to its earlier places with their stored orientation, and the g2o
+file gives those places a vertex from their stored pose.
 """
 
 from __future__ import annotations
@@ -374,8 +375,12 @@ def _write_outputs(
         "convention": "relative_pose maps query sensor to place sensor: p_place = T @ p_query",
         "evaluation": evaluation.to_dict() if evaluation is not None else None,
     }
-    files["closures.json"] = write_closures_json(out / "closures.json", closures, **facts)
-    files["closures.g2o"] = write_closures_g2o(out / "closures.g2o", closures, detector.poses)
+    stored = _stored_place_poses(detector)
+    full = {**stored, **detector.poses}
+    files["closures.json"] = write_closures_json(out / "closures.json", closures, full, **facts)
+    files["closures.g2o"] = write_closures_g2o(
+        out / "closures.g2o", closures, detector.poses, stored
+    )
     if detector.poses:
         rows = sorted(detector.poses)
         stamps = [detector.stamps_s.get(row, float(row)) for row in rows]
@@ -392,6 +397,17 @@ def _write_outputs(
         except ImportError:
             notes.append("closures.png skipped: matplotlib missing (pip install 'pnpgap[plot]')")
     return files, notes
+
+
+def _stored_place_poses(detector: ClosureDetector) -> dict[int, npt.NDArray[np.float64]]:
+    """Full stored poses of the places closures lead to that this run did not add itself."""
+    database = detector.recognizer.database
+    poses: dict[int, npt.NDArray[np.float64]] = {}
+    for row in sorted({closure.place_row for closure in detector.closures} - set(detector.poses)):
+        pose = database.place_pose(row)
+        if pose is not None:
+            poses[row] = pose
+    return poses
 
 
 def _plot(path: Path, detector: ClosureDetector) -> Path:
