@@ -11,7 +11,9 @@ Speed: for PGAPNet the per-point MLP is exported as 1x1 ``Conv`` over (B, C, N, 
 ``Gemm`` over (B*N, C). Same maths; onnxruntime runs it as blocked NCHWc convolutions with bias
 and ReLU fused into the kernel, about 20% faster per scan on a Zen 4 CPU than the Gemm +
 bias-broadcast + ReLU passes over 10k x 128 activations. The pooling is the model's own
-aggregator module (``pnpgap.training.models.aggregators``), traced as it is.
+aggregator module (``pnpgap.training.models.aggregators``), traced as it is. Beside it goes the
+point-sums graph (:mod:`pnpgap.export.point_sums`) for GAP/PFI aggregators, which the runtime
+evaluates in cache-sized runs of points; its parity with the one-shot graph is checked.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from pnpgap.training.models.aggregators import GAP, GAPPFI, PFI
 from pnpgap.training.models.pgap_net import PGAPNet
 from torch import nn
 
@@ -33,7 +36,9 @@ from pnpgap_infer.atomic import atomic_path
 from pnpgap_infer.contract import INPUT_NAME, ONNX_OPSET, OUTPUT_NAME, PreprocessConfig
 from pnpgap_infer.errors import ModelContractError
 from pnpgap_infer.meta import ModelMeta, file_sha256, write_model_meta
+from pnpgap_infer.point_sums import POINT_SUMS_KEY
 
+from .point_sums import export_point_sums
 from .verify import PARITY_TOLERANCE, verify_export
 
 __all__ = [
@@ -214,6 +219,12 @@ def _finish_graph(path: Path, descriptor_dim: int, facts: dict[str, Any]) -> Non
     onnx.save(model, str(path))
 
 
+def _has_point_sums(module: nn.Module) -> bool:
+    return isinstance(module, _ChannelsMajorPGAP) and isinstance(
+        module.aggregator, GAPPFI | GAP | PFI
+    )
+
+
 def _descriptor_dim(descriptor: nn.Module, num_points: int) -> int:
     with torch.no_grad():
         return int(descriptor(torch.randn(1, min(num_points, _TRACE_POINTS), 3)).shape[-1])
@@ -230,6 +241,7 @@ def export_descriptor(
     opset: int = ONNX_OPSET,
     precision: str = "fp32",
     extra: dict[str, Any] | None = None,
+    point_sums: bool = True,
 ) -> Path:
     """Export a descriptor network to ``out_path`` (+ its sidecar) after a parity check.
 
@@ -245,6 +257,8 @@ def export_descriptor(
         precision: only ``"fp32"``; int8 is derived from the fp32 file by
             :func:`pnpgap.export.quantize.quantize_int8`, which checks its recall.
         extra: more JSON-ready facts for the sidecar (e.g. model hyper-parameters).
+        point_sums: also write ``<stem>.sums.onnx`` where the model allows it (PGAPNet with a
+            GAP/PFI aggregator), named in the sidecar's ``extra["point_sums"]``.
 
     Returns:
         ``out_path`` as a Path.
@@ -270,6 +284,17 @@ def export_descriptor(
         _trace_to_onnx(module, temp_path, opset)
         _finish_graph(temp_path, descriptor_dim, facts)
         parity = verify_export(reference, temp_path, num_points=preprocess.num_points)
+        if point_sums and _has_point_sums(module):
+            spec = export_point_sums(
+                module.mlp,
+                module.aggregator,
+                module.fc,  # type: ignore[arg-type]
+                temp_path,
+                num_points=preprocess.num_points,
+                opset=opset,
+                final_model_path=out_path,
+            )
+            facts[POINT_SUMS_KEY] = spec.to_dict()
     meta = ModelMeta(
         descriptor_dim=descriptor_dim,
         num_points=preprocess.num_points,

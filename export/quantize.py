@@ -1,9 +1,10 @@
 """int8 variant of an exported fp32 model, kept only if its recall on a held-out sequence holds.
 
 Static QDQ quantisation of the per-point 1x1 convolutions (weights int8 per channel, activations
-uint8 calibrated on real scans); the Gram, the FC and the normalisation stay fp32. onnxruntime
-runs the convolutions with VNNI int8 kernels: about 1.45x less CPU per scan than fp32 on the
-2-core Zen 4 used for development (random-init PGAPNet, 20 x 10k points).
+uint8 calibrated on real scans); the Gram, the FC and the normalisation stay fp32. The
+point-sums graph beside the model (if any) is quantised the same way. Whether int8 is faster
+depends on the CPU (VNNI/AMX int8 kernels, or plain AVX2 where it may not be), so the speed of
+both is measured here and the sidecar records the recommended precision (:mod:`.speed`).
 
 A reduced-precision model must never be silently worse. Recall@1 of the fp32 and int8
 models is measured on a held-out sequence with the paper's protocol; a drop of more than
@@ -17,8 +18,10 @@ from __future__ import annotations
 import dataclasses
 import logging
 import tempfile
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -33,6 +36,9 @@ from pnpgap_infer.meta import (
     read_model_meta,
     write_model_meta,
 )
+from pnpgap_infer.point_sums import POINT_SUMS_KEY, PointSumsSpec, sums_path_for
+
+from .speed import measure_precisions
 
 __all__ = ["MAX_RECALL_DROP_PP", "QuantizeReport", "quantize_int8"]
 
@@ -63,6 +69,12 @@ class QuantizeReport:
     recall_at_1_int8: float
     drop_pp: float
     max_abs_error: float
+    speed: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def recommended(self) -> str:
+        """``"int8"`` or ``"fp32"``, from the speed measured on this machine."""
+        return str(self.speed.get("recommended", "fp32"))
 
 
 class _Calibration:
@@ -197,20 +209,35 @@ def quantize_int8(
             "--calibrate-on-held-out to accept that"
         )
     scans = _calibration_scans(calibration, meta)
+    sums_spec = PointSumsSpec.from_extra(meta.extra, fp32_path)
 
     # The temporary int8 file gets a sidecar of its own so the runtime can load it for the
     # recall check; that sidecar is removed whatever happens, the final one is written after.
     temp_sidecar: Path | None = None
     try:
-        with atomic_path(target, suffix=".onnx") as temp:
+        with ExitStack() as stack:
+            temp = stack.enter_context(atomic_path(target, suffix=".onnx"))
             temp_sidecar = meta_path_for(temp)
             _quantize(fp32_path, temp, scans)
+            extra = {**meta.extra, "quantized_from_onnx_sha256": meta.onnx_sha256}
+            sums_name = ""
+            if sums_spec is not None:
+                # The point-sums graph is quantised the same way, so chunked int8 runs int8.
+                sums_temp = stack.enter_context(atomic_path(sums_path_for(target), suffix=".onnx"))
+                _quantize(fp32_path.with_name(sums_spec.file), sums_temp, scans)
+                sums_name = sums_path_for(target).name
+                extra[POINT_SUMS_KEY] = {
+                    **sums_spec.to_dict(),
+                    "file": sums_temp.name,
+                    "sha256": file_sha256(sums_temp),
+                    "parity_max_abs_error": None,
+                }
             int8_meta = dataclasses.replace(
                 meta,
                 precision="int8",
                 onnx_sha256=file_sha256(temp),
                 parity_max_abs_error=None,
-                extra={**meta.extra, "quantized_from_onnx_sha256": meta.onnx_sha256},
+                extra=extra,
             )
             write_model_meta(int8_meta, temp)
             fp32_run = onnx_embedder(fp32_path, threads=1)
@@ -232,13 +259,16 @@ def quantize_int8(
                     f"is {drop_pp:.2f} points below fp32 {fp32_result.recall_at_1:.2%} (limit "
                     f"{max_drop_pp:.2f}); the int8 model was not kept, use the fp32 one"
                 )
+            speed = measure_precisions(fp32_path, temp, scans)
+            if sums_spec is not None:
+                extra[POINT_SUMS_KEY] = {**extra[POINT_SUMS_KEY], "file": sums_name}
     finally:
         if temp_sidecar is not None:
             temp_sidecar.unlink(missing_ok=True)
     final_meta = dataclasses.replace(
         int8_meta,
         extra={
-            **int8_meta.extra,
+            **extra,
             "held_out_sequence": sequence.name,
             "calibration_sequence": str(calibration),
             "held_out_queries": fp32_result.num_counted,
@@ -246,14 +276,18 @@ def quantize_int8(
             "recall_at_1_int8": int8_result.recall_at_1,
             "recall_drop_pp": drop_pp,
             "max_abs_error_vs_fp32": max_abs,
+            "precision_choice": speed,
         },
     )
     write_model_meta(final_meta, target)
     logger.info(
-        "int8 %s: Recall@1 %.3f vs fp32 %.3f",
+        "int8 %s: Recall@1 %.3f vs fp32 %.3f; %.1f vs %.1f ms per batch here, recommended %s",
         target,
         int8_result.recall_at_1,
         fp32_result.recall_at_1,
+        speed["int8_ms_per_batch"],
+        speed["fp32_ms_per_batch"],
+        speed["recommended"],
     )
     return QuantizeReport(
         path=target,
@@ -263,4 +297,5 @@ def quantize_int8(
         recall_at_1_int8=int8_result.recall_at_1,
         drop_pp=drop_pp,
         max_abs_error=max_abs,
+        speed=speed,
     )

@@ -4,10 +4,12 @@
 and outputs against the sidecar (a mismatch is an error, not a guess), warms it up and turns
 preprocessed batches ``(B, N, 3)`` into unit descriptors ``(B, D)``.
 
-Speed (issue 6): the exported graph is already BN-folded and laid out for fused 1x1 convolutions;
-here the session runs with all graph optimisations and sequential execution, and a large batch is
-split into chunks of a few scans. Chunks bound the session's memory (about 5 MB of activations per
-scan at 10k points) and can run concurrently (``workers``), one core each.
+Speed: the exported graph is already BN-folded and laid out for fused 1x1 convolutions; here
+the session runs with all graph optimisations and sequential execution. When the sidecar names a
+point-sums graph (:mod:`pnpgap_infer.point_sums`), scans are evaluated in runs of a few thousand
+points whose partial sums add up to the same descriptor, so the activations stay in the CPU
+caches; otherwise a large batch is split into chunks of a few scans of the one-shot graph. Runs
+and chunks can go concurrently (``workers``), one core each.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import numpy.typing as npt
 from .contract import PreprocessConfig
 from .errors import ModelContractError, ModelFileError, ProviderError, ScanFormatError
 from .meta import ModelMeta, read_model_meta, verify_onnx_sha256
+from .point_sums import POINT_SUMS_OUTPUT, PointSumsSpec, finish_partials, plan_runs
 
 __all__ = [
     "DEFAULT_CHUNK_SCANS",
@@ -149,6 +152,49 @@ def _check_session(session: Any, meta: ModelMeta, model_path: Path) -> None:
         )
 
 
+def _load_point_sums(
+    spec: PointSumsSpec,
+    meta: ModelMeta,
+    model_path: Path,
+    *,
+    providers: Sequence[str],
+    threads: int | None,
+) -> Any:
+    """The session of the point-sums graph beside ``model_path``, hash and IO checked."""
+    path = model_path.with_name(spec.file)
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise ModelFileError(
+            f"{path}: cannot read the point-sums graph that {_sidecar_name(model_path)} names "
+            f"({err}); copy it beside the model, or load with point_chunks=False"
+        ) from err
+    actual = hashlib.sha256(data).hexdigest()
+    if actual != spec.sha256:
+        raise ModelFileError(
+            f"{path}: sha256 {actual[:12]}... differs from {spec.sha256[:12]}... in "
+            f"{_sidecar_name(model_path)}; the point-sums graph belongs to another model"
+        )
+    session = build_session(data, model_path=path, providers=providers, threads=threads)
+    inputs, outputs = session.get_inputs(), session.get_outputs()
+    if (
+        [node.name for node in inputs] != [meta.input_name]
+        or [node.name for node in outputs] != [POINT_SUMS_OUTPUT]
+        or len(outputs[0].shape) != 3
+    ):
+        raise ModelContractError(
+            f"{path}: expected input {meta.input_name!r} and output {POINT_SUMS_OUTPUT!r} "
+            f"(B, 2, D), found inputs {[n.name for n in inputs]}, outputs "
+            f"{[(n.name, _dims(n.shape)) for n in outputs]}"
+        )
+    return session
+
+
+def _sidecar_name(model_path: Path) -> str:
+    """The sidecar's file name, for messages."""
+    return model_path.with_suffix(".json").name
+
+
 def _chunk_bounds(count: int, chunk_scans: int, workers: int) -> list[tuple[int, int]]:
     """Split ``count`` scans into equal-as-possible runs of <= chunk_scans, a multiple of workers.
 
@@ -176,10 +222,20 @@ class DescriptorModel:
         model_path: Path,
         chunk_scans: int = DEFAULT_CHUNK_SCANS,
         workers: int = 1,
+        sums_session: Any | None = None,
+        sums_spec: PointSumsSpec | None = None,
+        chunk_points: int | None = None,
     ) -> None:
         """Wrap an already checked session; prefer :meth:`from_files`."""
         if chunk_scans < 1:
             raise ValueError(f"chunk_scans must be >= 1, got {chunk_scans}")
+        if chunk_points is not None and chunk_points < 1:
+            raise ValueError(f"chunk_points must be >= 1, got {chunk_points}")
+        if (sums_session is None) != (sums_spec is None):
+            raise ValueError("sums_session and sums_spec go together")
+        self._sums_session = sums_session
+        self._sums_spec = sums_spec
+        self._chunk_points = chunk_points or (sums_spec.chunk_points if sums_spec else 1)
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self._workers = workers
@@ -201,6 +257,8 @@ class DescriptorModel:
         warmup: bool = True,
         chunk_scans: int = DEFAULT_CHUNK_SCANS,
         workers: int = 1,
+        point_chunks: bool = True,
+        chunk_points: int | None = None,
     ) -> DescriptorModel:
         """Load ``model.onnx`` and its sidecar ``model.json`` and check them against each other.
 
@@ -218,6 +276,10 @@ class DescriptorModel:
                 releases the GIL). With ``threads=1, workers=2`` two cores each embed their own
                 scans without the per-operator synchronisation of intra-op threads: fastest for
                 large batches on a small, busy CPU. CPU use is about ``threads * workers``.
+            point_chunks: evaluate scans in runs of ``chunk_points`` points through the
+                point-sums graph when the sidecar names one (the same descriptor within 1e-5,
+                faster for large scans); ``False`` runs the one-shot graph.
+            chunk_points: points per run; default the sidecar's recommendation.
 
         Returns:
             The ready model.
@@ -258,7 +320,26 @@ class DescriptorModel:
                     ", ".join(active),
                 )
         _check_session(session, meta, model_path)
-        model = cls(session, meta, model_path=model_path, chunk_scans=chunk_scans, workers=workers)
+        spec = PointSumsSpec.from_extra(meta.extra, model_path) if point_chunks else None
+        sums_session = None
+        if spec is not None:
+            sums_session = _load_point_sums(
+                spec,
+                meta,
+                model_path,
+                providers=list(session.get_providers()),
+                threads=threads,
+            )
+        model = cls(
+            session,
+            meta,
+            model_path=model_path,
+            chunk_scans=chunk_scans,
+            workers=workers,
+            sums_session=sums_session,
+            sums_spec=spec,
+            chunk_points=chunk_points,
+        )
         if warmup:
             model._warm_up()
         return model
@@ -294,6 +375,21 @@ class DescriptorModel:
         return self._meta.preprocess
 
     @property
+    def point_chunked(self) -> bool:
+        """Whether scans run in point runs through the point-sums graph."""
+        return self._sums_session is not None
+
+    @property
+    def chunk_points(self) -> int | None:
+        """Points per run of the point-sums graph, or None for the one-shot graph."""
+        return self._chunk_points if self._sums_session is not None else None
+
+    @property
+    def sessions(self) -> list[Any]:
+        """The onnxruntime sessions in use: the one-shot graph's, then the point-sums one's."""
+        return [self._session] + ([self._sums_session] if self._sums_session else [])
+
+    @property
     def providers(self) -> list[str]:
         """Execution providers the session actually runs with."""
         return list(self._session.get_providers())
@@ -315,6 +411,8 @@ class DescriptorModel:
         count = points.shape[0]
         if count == 0:
             return np.zeros((0, self.descriptor_dim), dtype=np.float32)
+        if self._sums_session is not None:
+            return self._embed_point_runs(points)
         bounds = _chunk_bounds(count, self._chunk_scans, self._workers)
         if len(bounds) == 1:
             return self._run(points)
@@ -331,6 +429,32 @@ class DescriptorModel:
             with ThreadPoolExecutor(self._workers, thread_name_prefix="pnpgap-embed") as pool:
                 list(pool.map(run_chunk, bounds))
         return out
+
+    def _embed_point_runs(self, points: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Descriptors from the partial sums of runs of points (see :mod:`.point_sums`)."""
+        if self._sums_spec is None or self._sums_session is None:
+            raise RuntimeError("no point-sums graph loaded")
+        session, spec = self._sums_session, self._sums_spec
+        count, num = points.shape[0], points.shape[1]
+        runs = plan_runs(count, num, self._chunk_points)
+        feed = self._meta.input_name
+
+        def run(bounds: tuple[int, int, int, int]) -> npt.NDArray[np.float32]:
+            b0, b1, p0, p1 = bounds
+            part: npt.NDArray[np.float32] = session.run(
+                [POINT_SUMS_OUTPUT], {feed: points[b0:b1, p0:p1]}
+            )[0]
+            return part
+
+        if self._workers == 1 or len(runs) == 1:
+            parts = [run(bounds) for bounds in runs]
+        else:
+            with ThreadPoolExecutor(self._workers, thread_name_prefix="pnpgap-embed") as pool:
+                parts = list(pool.map(run, runs))
+        total = np.zeros((count, 2, self.descriptor_dim), dtype=np.float64)
+        for (b0, b1, _, _), part in zip(runs, parts, strict=True):
+            total[b0:b1] += part
+        return finish_partials(total, num, spec.gram_divisor)
 
     def embed_one(self, points: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         """Descriptor of one preprocessed scan: points (N, 3) float32 -> (D,) float32."""
@@ -377,7 +501,7 @@ class DescriptorModel:
         rng = np.random.default_rng(_WARMUP_SEED)
         points = self._fixed_points or self.num_points
         batch = (rng.standard_normal((1, points, 3)) * 10.0).astype(np.float32)
-        descriptors = self._run(batch)
+        descriptors = self.embed(batch)
         if descriptors.shape != (1, self.descriptor_dim):
             raise ModelContractError(
                 f"{self._model_path}: warm-up output has shape {descriptors.shape}, expected "

@@ -240,7 +240,8 @@ def test_failing_parity_keeps_previous_export(
         model_kind="pgap",
         slc_trained=False,
     )
-    before = out.read_bytes(), out.with_suffix(".json").read_text()
+    sums = tmp_path / "m.sums.onnx"
+    before = out.read_bytes(), out.with_suffix(".json").read_text(), sums.read_bytes()
     real_verify = onnx_export.verify_export
 
     def strict_verify(descriptor: nn.Module, onnx_path: Path, *, num_points: int) -> float:
@@ -251,8 +252,8 @@ def test_failing_parity_keeps_previous_export(
         export_descriptor(
             _random_pgap(seed=9), out, preprocess=PREPROCESS, model_kind="pgap", slc_trained=False
         )
-    assert (out.read_bytes(), out.with_suffix(".json").read_text()) == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.onnx"]
+    assert (out.read_bytes(), out.with_suffix(".json").read_text(), sums.read_bytes()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.onnx", "m.sums.onnx"]
 
 
 def test_bad_arguments(tmp_path: Path) -> None:

@@ -70,8 +70,14 @@ def test_int8_kept_with_recall_report(
         "held_out",
         "model.int8.json",
         "model.int8.onnx",
+        "model.int8.sums.onnx",
         "train",
     ]
+    choice = meta.extra["precision_choice"]
+    assert choice["recommended"] in ("fp32", "int8") and choice["fp32_ms_per_batch"] > 0
+    assert choice["recommended"] == report.recommended
+    assert meta.extra["point_sums"]["file"] == "model.int8.sums.onnx"
+    assert int8.point_chunked
 
 
 def test_int8_refused_when_recall_drops(
