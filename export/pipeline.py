@@ -6,18 +6,28 @@ reference path was never asked for, so a model already there from another checkp
 replaced (maps built with it would stop loading): the export stops and says so. torch is
 imported only when :func:`export_model` runs, so the request checks work without it.
 
+``auto`` exports both, times them on this machine (:mod:`.speed`) and deploys the faster one
+that passed the recall gate; both sidecars record the choice and the figures.
+
 int8 calibration uses training scans: ``--calibration``, else the first training sequence the
 checkpoint's config names that exists here; never the held-out sequence unless asked for.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from pnpgap_infer.errors import ModelFileError, PnpgapError
-from pnpgap_infer.meta import ModelMeta, file_sha256, meta_path_for, read_model_meta
+from pnpgap_infer.meta import (
+    ModelMeta,
+    file_sha256,
+    meta_path_for,
+    read_model_meta,
+    write_model_meta,
+)
 
 if TYPE_CHECKING:
     from .quantize import QuantizeReport
@@ -30,9 +40,12 @@ __all__ = [
     "export_paths",
 ]
 
-#: What ``pnpgap export --precision`` offers. fp16 is not: onnxruntime has no fast fp16 CPU
-#: kernels on x86, so it would be slower than fp32 on the robots this targets.
-EXPORT_PRECISIONS = ("fp32", "int8")
+#: What ``pnpgap export --precision`` offers: ``auto`` measures fp32 against int8 here and
+#: deploys the faster one that keeps recall. fp16 and bf16 are not offered: onnxruntime has no
+#: fp16/bf16 CPU kernels for these convolutions on x86 without AVX-512 FP16/BF16 (it casts back
+#: to fp32 kernels), so they would not be faster on the robots this targets.
+EXPORT_PRECISIONS = ("fp32", "int8", "auto")
+_REDUCED = ("int8", "auto")
 
 
 @dataclass(frozen=True)
@@ -40,7 +53,8 @@ class ExportResult:
     """What an export wrote.
 
     Attributes:
-        model_path: the file to deploy (the int8 one when int8 was asked for).
+        model_path: the file to deploy (the int8 one when int8 was asked for; with auto, the
+            one measured faster here that passed the recall gate).
         fp32_path: the fp32 model (the same file as ``model_path`` for an fp32 export).
         meta: the sidecar of ``model_path``.
         fp32_parity: max |torch - onnxruntime| of the fp32 export.
@@ -78,10 +92,10 @@ def check_export_request(
         )
     if output is not None and output.suffix != ".onnx":
         raise ValueError(f"--output {output}: the model file must end in .onnx (sidecar: .json)")
-    if precision == "int8" and held_out is None:
-        raise ValueError("--precision int8 needs --held-out SEQUENCE")
+    if precision in _REDUCED and held_out is None:
+        raise ValueError(f"--precision {precision} needs --held-out SEQUENCE")
     if precision == "fp32" and (held_out is not None or calibration is not None):
-        raise ValueError("--held-out/--calibration only apply to --precision int8")
+        raise ValueError("--held-out/--calibration only apply to --precision int8 or auto")
 
 
 def export_paths(checkpoint: Path, output: Path | None, precision: str) -> tuple[Path, Path | None]:
@@ -89,8 +103,12 @@ def export_paths(checkpoint: Path, output: Path | None, precision: str) -> tuple
 
     fp32: ``output`` or ``<checkpoint stem>.onnx``. int8: ``output`` or
     ``<checkpoint stem>.int8.onnx``, with the fp32 reference beside it
-    (``model.int8.onnx`` -> ``model.onnx``, ``x.onnx`` -> ``x.fp32.onnx``).
+    (``model.int8.onnx`` -> ``model.onnx``, ``x.onnx`` -> ``x.fp32.onnx``). auto: fp32 at
+    ``output`` or ``<checkpoint stem>.onnx``, int8 beside it as ``<stem>.int8.onnx``.
     """
+    if precision == "auto":
+        fp32 = output or checkpoint.with_suffix(".onnx")
+        return fp32, fp32.with_name(fp32.name[: -len(".onnx")] + ".int8.onnx")
     if precision == "fp32":
         return (output or checkpoint.with_suffix(".onnx")), None
     if output is None:
@@ -142,6 +160,15 @@ def _training_calibration(checkpoint: Path) -> Path:
     )
 
 
+def _record_choice(fp32_path: Path, report: QuantizeReport) -> None:
+    """Write the measured choice into the fp32 sidecar too (the int8 one already has it)."""
+    meta = read_model_meta(fp32_path)
+    choice = {**report.speed, "int8_file": report.path.name, "recall_drop_pp": report.drop_pp}
+    write_model_meta(
+        dataclasses.replace(meta, extra={**meta.extra, "precision_choice": choice}), fp32_path
+    )
+
+
 def export_model(
     checkpoint: str | Path,
     output: str | Path | None = None,
@@ -179,7 +206,8 @@ def export_model(
     check_export_request(precision, out, held, calib)
     fp32_path, int8_path = export_paths(checkpoint, out, precision)
     if int8_path is not None:
-        _check_reference_path(fp32_path, checkpoint)
+        if precision == "int8" or out is None:
+            _check_reference_path(fp32_path, checkpoint)
         if calib is None and not calibrate_on_held_out:
             calib = _training_calibration(checkpoint)
     written = export_checkpoint(checkpoint, fp32_path)
@@ -196,7 +224,9 @@ def export_model(
             calibrate_on_held_out=calibrate_on_held_out,
             show_progress=show_progress,
         )
-        written = report.path
+        _record_choice(fp32_path, report)
+        deploy_int8 = precision == "int8" or report.recommended == "int8"
+        written = report.path if deploy_int8 else fp32_path
     return ExportResult(
         model_path=written,
         fp32_path=fp32_path,

@@ -36,7 +36,10 @@ def export_command(
     precision: str = typer.Option(
         "fp32",
         "--precision",
-        help="fp32, or int8 (also writes the fp32 reference; needs --held-out).",
+        help=(
+            "fp32; int8 (also writes the fp32 reference; needs --held-out); or auto (writes "
+            "both, times them on this machine and deploys the faster one that keeps recall)."
+        ),
     ),
     held_out: Path | None = typer.Option(
         None,
@@ -76,6 +79,8 @@ def export_command(
         pnpgap export authors_checkpoint.pth
 
         pnpgap export best.pt -o model.int8.onnx --precision int8 --held-out data/SJ23
+
+        pnpgap export best.pt -o model.onnx --precision auto --held-out data/SJ23
     """
     from pnpgap.export.pipeline import check_export_request
     from rich.console import Console
@@ -111,6 +116,15 @@ def export_command(
                 f"({q.num_queries} queries, drop {q.drop_pp:.2f} points)",
             ),
         ]
+        if q.speed:
+            rows.append(
+                (
+                    "measured here",
+                    f"fp32 {q.speed['fp32_ms_per_batch']:.1f} ms, int8 "
+                    f"{q.speed['int8_ms_per_batch']:.1f} ms per {q.speed['batch']} "
+                    f"({q.speed['cpu']}): recommended {q.recommended}",
+                )
+            )
     parity = result.fp32_parity
     rows = [
         ("model", f"{meta.model_kind} ({meta.extra.get('layout', '?')} layout, {meta.precision})"),
