@@ -30,13 +30,16 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
 
 from .assets import default_model_path
 from .errors import IndexMismatchError, ModelFileError
+from .fleet.backend import PlaceBackend
+from .fleet.factory import open_place_backend, save_backend
+from .fleet.uri import is_backend_uri
 from .index import IndexSpec, Match, PlaceDatabase, manifest_path_for, map_model_file
 from .preprocess import preprocess_scan
 from .runtime import DescriptorModel
@@ -47,6 +50,8 @@ from .verify.score import ScoreCalibration, calibration_of
 from .verify.store import PlaceSignature, VerificationSpec, make_signature, voxel_downsample
 
 __all__ = ["DEFAULT_TOP_K", "Match", "PlaceRecognizer"]
+
+_Backend = TypeVar("_Backend", bound=PlaceBackend)
 
 logger = logging.getLogger(__name__)
 
@@ -80,7 +85,7 @@ class PlaceRecognizer:
     def __init__(
         self,
         model: str | Path | DescriptorModel | None = None,
-        database: str | Path | PlaceDatabase | None = None,
+        database: str | Path | PlaceBackend | None = None,
         *,
         providers: Sequence[str] | None = None,
         threads: int | None = None,
@@ -96,7 +101,9 @@ class PlaceRecognizer:
                 :class:`DescriptorModel`, or ``None``: the saved database's own model when
                 ``database`` is a path, else the default model shipped in ``pnpgap_infer/assets``.
             database: a saved database (``map/index.faiss`` or ``map/index.json``), a
-                :class:`PlaceDatabase`, or ``None`` for a new empty one.
+                :class:`PlaceDatabase`, a fleet map (``"milvus://HOST:PORT/COLLECTION"``,
+                ``"milvus-lite:PATH.db"``, see :mod:`pnpgap_infer.fleet`) or another
+                :class:`~pnpgap_infer.fleet.PlaceBackend`, or ``None`` for a new empty one.
             providers: onnxruntime execution providers (default CPU).
             threads: onnxruntime intra-op threads.
             session: a prebuilt ``onnxruntime.InferenceSession`` of the model file.
@@ -132,6 +139,7 @@ class PlaceRecognizer:
         self.score_calibration: ScoreCalibration = calibration_of(
             self._model.meta.extra, source=f"{self._model.model_path} sidecar"
         )
+        self._database: PlaceBackend
         if database is None:
             spec = VerificationSpec() if verification is True else verification or None
             self._database = PlaceDatabase(
@@ -141,17 +149,27 @@ class PlaceRecognizer:
                 model_path=str(self._model.model_path.resolve()),
                 verification=spec,
             )
+        elif is_backend_uri(database):
+            self._database = open_place_backend(
+                str(database),
+                descriptor_dim=self._model.descriptor_dim,
+                model_onnx_sha256=self._model.onnx_sha256,
+                model_path=str(self._model.model_path.resolve()),
+                verification=VerificationSpec() if verification is True else verification or None,
+            )
         elif isinstance(database, PlaceDatabase):
             self._database = self._checked(database, database.path or Path("<PlaceDatabase>"))
+        elif isinstance(database, PlaceBackend):
+            self._database = self._checked(database, Path(f"<{type(database).__name__}>"))
         else:
             self._database = self._load_database(database)
         self._database.score_calibration = self.score_calibration
 
     @staticmethod
-    def _model_path(model: str | Path | None, database: str | Path | PlaceDatabase | None) -> Path:
+    def _model_path(model: str | Path | None, database: str | Path | PlaceBackend | None) -> Path:
         if model is not None:
             return Path(model)
-        if database is None or isinstance(database, PlaceDatabase):
+        if database is None or isinstance(database, PlaceBackend) or is_backend_uri(database):
             return default_model_path()
         found = map_model_file(database)
         if found is None:
@@ -170,7 +188,21 @@ class PlaceRecognizer:
 
     @property
     def database(self) -> PlaceDatabase:
-        """The place database being filled and queried."""
+        """The local place database being filled and queried (:attr:`backend` for any).
+
+        Raises:
+            IndexMismatchError: the recognizer runs on a fleet map (use :attr:`backend`).
+        """
+        if not isinstance(self._database, PlaceDatabase):
+            raise IndexMismatchError(
+                f"this recognizer runs on {type(self._database).__name__}, not a local "
+                "PlaceDatabase; use recognizer.backend"
+            )
+        return self._database
+
+    @property
+    def backend(self) -> PlaceBackend:
+        """The place database in use: a local :class:`PlaceDatabase` or a fleet map."""
         return self._database
 
     @property
@@ -512,6 +544,8 @@ class PlaceRecognizer:
         the folder alone reopens with ``PlaceRecognizer(database=path)``. A map on disk that
         this database was not loaded from or saved to is never overwritten unless ``replace``.
         """
+        if not isinstance(self._database, PlaceDatabase):
+            return save_backend(self._database, path)
         target = path if path is not None else self._database.path
         if target is None:
             raise ValueError("this database was never saved or loaded: give save() a path")
@@ -534,7 +568,7 @@ class PlaceRecognizer:
         logger.debug("loaded %d places from %s", len(database), path)
         return database
 
-    def _checked(self, database: PlaceDatabase, where: Path) -> PlaceDatabase:
+    def _checked(self, database: _Backend, where: Path) -> _Backend:
         if database.descriptor_dim != self._model.descriptor_dim:
             raise IndexMismatchError(
                 f"{where}: database holds {database.descriptor_dim}-d descriptors, the model "

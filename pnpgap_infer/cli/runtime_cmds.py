@@ -145,8 +145,11 @@ def query(
         help="The query scan (.bin, .npy, .pcd, .ply), or a map id: <bag>#<topic>#<index>, "
         "<pcap>#<frame>.",
     ),
-    db: Path = typer.Option(
-        ..., "--db", readable=False, help="The database (map/, index.faiss or index.json)."
+    db: str = typer.Option(
+        ...,
+        "--db",
+        help="The database (map/, index.faiss or index.json) or a fleet map "
+        "(milvus://HOST:PORT/COLLECTION, milvus-lite:PATH.db).",
     ),
     model: Path | None = typer.Option(
         None,
@@ -186,16 +189,19 @@ def query(
       pnpgap query scan.pcd --db map/index.faiss -k 10 --json
       pnpgap query 'drive.bag#/velodyne_points#000042' --db map/index.faiss
       pnpgap query drive.pcap --index 3 --db map/index.faiss
+      pnpgap query scan.bin --db milvus://10.0.0.5:19530/farm --model model.onnx
     """
+    from ..fleet.uri import is_backend_uri
     from ..io.recorded import read_recorded_scan
     from ..recognizer import PlaceRecognizer
 
     points, source = read_recorded_scan(
         scan, format=format, topic=topic, index=index, metadata=metadata
     )
-    if db.is_dir():  # a map folder, as replay writes it
-        db = db / "index.faiss"
-    recognizer = PlaceRecognizer(model, db, threads=threads)
+    database: str | Path = db if is_backend_uri(db) else Path(db)
+    if isinstance(database, Path) and database.is_dir():  # a map folder, as replay writes it
+        database = database / "index.faiss"
+    recognizer = PlaceRecognizer(model, database, threads=threads)
     matches = recognizer.query(
         points,
         k,
@@ -208,7 +214,7 @@ def query(
         _print_json([match.to_dict() for match in matches])
         return
     stages = "two stages" if recognizer.verifies and verify is not False else "stage 1 only"
-    table = Table(title=f"{source} vs {db} ({len(recognizer)} places, {stages})")
+    table = Table(title=f"{source} vs {database} ({len(recognizer)} places, {stages})")
     columns = ("rank", "scan id", "score", "verified", "yaw (deg)", "similarity", "pose (x, y, z)")
     for column in columns:
         table.add_column(column, justify="left" if column in ("scan id",) else "right")
@@ -225,6 +231,60 @@ def query(
             pose,
         )
     Console().print(table)
+
+
+@index_app.command("export-milvus")
+def index_export_milvus(
+    source: str = typer.Argument(
+        ..., help="A local map (map/ or map/index.faiss) or a fleet map URI to copy from."
+    ),
+    to: str = typer.Option(
+        ..., "--to", help="Where to copy: a fleet map URI, or a local map folder for a URI source."
+    ),
+    robot: str | None = typer.Option(
+        None, "--robot", help="From a fleet map: copy only this robot's places."
+    ),
+    session: str | None = typer.Option(
+        None, "--session", help="From a fleet map: copy only this session's places."
+    ),
+    replace: bool = typer.Option(False, "--replace", help="Overwrite a local map at --to."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Copy a map into Milvus, or a Milvus collection back into a local map (ids, poses kept).
+
+    The places of a local map are recorded under the URI's robot and session (?robot=,
+    ?session=; defaults robot0, session0).
+
+    Examples:
+      pnpgap index export-milvus map/ --to milvus-lite:fleet.db
+      pnpgap index export-milvus map/ --to 'milvus://10.0.0.5:19530/farm?robot=r2&session=june'
+      pnpgap index export-milvus milvus-lite:fleet.db --to map-copy/ --robot r2
+    """
+    from ..fleet.transfer import export_from_milvus, export_to_milvus
+    from ..fleet.uri import is_backend_uri
+
+    if is_backend_uri(source) == is_backend_uri(to):
+        raise typer.BadParameter(
+            f"one of SOURCE ({source}) and --to ({to}) must be a fleet map URI "
+            "(milvus://HOST:PORT/COLLECTION or milvus-lite:PATH.db) and the other a local map"
+        )
+    if is_backend_uri(source):
+        summary = export_from_milvus(
+            source, Path(to), robot_id=robot, session_id=session, replace=replace
+        )
+    else:
+        if robot is not None or session is not None:
+            raise typer.BadParameter(
+                "--robot/--session select places of a fleet map; to label exported places, "
+                "put ?robot=...&session=... on the --to URI"
+            )
+        summary = export_to_milvus(Path(source), to)
+    if as_json:
+        _print_json(summary.to_dict())
+        return
+    Console().print(
+        f"[green]{summary.count}[/green] places copied from {summary.source} to {summary.target}"
+    )
 
 
 @app.command()
