@@ -1,7 +1,10 @@
-"""What a file is and what it holds, for ``pnpgap info``: a model, a database, a scan or a bag."""
+"""What a file is and what it holds, for ``pnpgap info``: a model, a database, a scan, a bag or
+an Ouster pcap."""
 
 from __future__ import annotations
 
+import json
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -11,12 +14,15 @@ from ._index_files import is_database_manifest
 from .errors import ScanFormatError
 from .index import PlaceDatabase, manifest_path_for, map_model_file
 from .io import READERS, inspect_bag, is_bag, pointcloud_topics, read_scan
+from .io.ouster import count_pcap_frames, is_pcap, pcap_metadata
+from .se3 import has_orientation
 
 __all__ = ["describe_file", "file_kind"]
 
 
 def file_kind(path: str | Path) -> str:
-    """``"model"``, ``"database"``, ``"bag"`` or ``"scan"``, from the name and manifest.
+    """``"model"``, ``"database"``, ``"bag"``, ``"pcap"`` or ``"scan"``, from the name and
+    manifest.
 
     Raises:
         ScanFormatError: the path does not exist (no manifest either) or is of no known kind.
@@ -31,6 +37,8 @@ def file_kind(path: str | Path) -> str:
         return "model"  # a model sidecar: describe the model beside it
     if is_bag(path):
         return "bag"
+    if is_pcap(path):
+        return "pcap"
     if not path.exists() and _is_database_manifest(manifest_path_for(path)):
         return "database"
     if not path.exists():
@@ -39,7 +47,8 @@ def file_kind(path: str | Path) -> str:
         return "scan"
     raise ScanFormatError(
         f"{path}: unknown file kind; expected a model (.onnx), a database (.faiss/.json), a bag "
-        f"(.bag, .db3, .mcap, ROS2 folder) or a scan ({', '.join(sorted(READERS))})"
+        f"(.bag, .db3, .mcap, ROS2 folder), an Ouster .pcap or a scan "
+        f"({', '.join(sorted(READERS))})"
     )
 
 
@@ -49,12 +58,23 @@ def _is_database_manifest(path: Path) -> bool:
 
 
 def describe_file(
-    path: str | Path, *, format: str | None = None, topic: str | None = None
+    path: str | Path,
+    *,
+    format: str | None = None,
+    topic: str | None = None,
+    metadata: str | Path | None = None,
 ) -> dict[str, Any]:
-    """JSON-ready facts about a model, database, bag or scan file (checked as it is read).
+    """JSON-ready facts about a model, database, bag, pcap or scan file (checked as read).
+
+    Args:
+        path: the file.
+        format: read it as this scan format.
+        topic: a bag's PointCloud2 topic.
+        metadata: an Ouster pcap's sensor ``.json`` (default: beside the pcap).
 
     Raises:
-        PnpgapError subclasses: the file is missing, damaged or of no known kind.
+        PnpgapError subclasses: the file is missing, damaged or of no known kind, or a pcap
+            has no metadata.
     """
     path = Path(path)
     kind = "scan" if format is not None else file_kind(path)
@@ -63,10 +83,13 @@ def describe_file(
     if kind == "database":
         database = PlaceDatabase.load(path)
         model = map_model_file(path)
+        positions, quaternions = database.place_poses()
         facts = database.summary() | {
             "kind": "database",
             "path": str(manifest_path_for(path)),
             "model_file": None if model is None else str(model),
+            "places_with_position": int(np.isfinite(positions).all(axis=1).sum()),
+            "places_with_orientation": int(has_orientation(quaternions).sum()),
             "queries": "two-stage (descriptor top-k, then Scan Context re-rank and yaw)"
             if database.verification is not None
             else "stage 1 only (descriptors; saved without stage-2 data: rebuild to verify)",
@@ -85,7 +108,97 @@ def describe_file(
                 }
         info = inspect_bag(path, topic)
         return {"kind": "bag", "path": str(path), "topic": info.topic, "scans": info.count}
+    if kind == "pcap":
+        return _pcap_facts(path, metadata)
     return _scan_facts(path, format)
+
+
+# libpcap magic numbers (microsecond and nanosecond stamps), in file byte order
+_PCAP_MAGIC = {b"\xd4\xc3\xb2\xa1": "<", b"\xa1\xb2\xc3\xd4": ">",
+               b"\x4d\x3c\xb2\xa1": "<", b"\xa1\xb2\x3c\x4d": ">"}  # fmt: skip
+
+
+def _pcap_facts(path: Path, metadata: str | Path | None) -> dict[str, Any]:
+    """Sensor facts from the metadata (no SDK needed), packets from the pcap's record headers,
+    frames from ouster-sdk (or the line that says how to install it)."""
+    meta = pcap_metadata(path, metadata)
+    try:
+        values = json.loads(meta.read_bytes())
+    except (ValueError, UnicodeDecodeError, RecursionError) as err:
+        raise ScanFormatError(f"{meta}: Ouster metadata is not valid JSON ({err})") from err
+    if not isinstance(values, dict):
+        raise ScanFormatError(f"{meta}: Ouster metadata must be a JSON object")
+    sensor = _ouster_sensor(meta, values)
+    facts: dict[str, Any] = {
+        "kind": "pcap",
+        "path": str(path),
+        "metadata": str(meta),
+        "bytes": path.stat().st_size,
+        "packets": _pcap_packets(path),
+        "sensor": sensor,
+    }
+    try:
+        facts["frames"] = count_pcap_frames(path, meta)
+    except ImportError as err:
+        facts["frames"] = None
+        facts["frames_note"] = str(err)
+    return facts
+
+
+def _ouster_sensor(meta: Path, values: dict[str, Any]) -> dict[str, Any]:
+    """Model, serial, firmware, mode and image size, from the flat (firmware 2.x) or the
+    nested (SDK 0.11+) metadata layout."""
+    nested, params = values.get("sensor_info"), values.get("config_params")
+    info: dict[str, Any] = nested if isinstance(nested, dict) else values
+    config: dict[str, Any] = params if isinstance(params, dict) else {}
+    layout = values.get("lidar_data_format") or values.get("data_format")
+    if not isinstance(layout, dict):
+        raise ScanFormatError(
+            f"{meta}: Ouster metadata has no data_format (or lidar_data_format) object; "
+            "expected the .json the sensor driver saved"
+        )
+    columns, rows = layout.get("columns_per_frame"), layout.get("pixels_per_column")
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (columns, rows)):
+        raise ScanFormatError(
+            f"{meta}: expected positive integers columns_per_frame and pixels_per_column, "
+            f"found {columns!r} and {rows!r}"
+        )
+    return {
+        "product": info.get("prod_line"),
+        "serial": info.get("prod_sn"),
+        "firmware": info.get("build_rev") or info.get("image_rev"),
+        "lidar_mode": config.get("lidar_mode", values.get("lidar_mode")),
+        "udp_profile_lidar": config.get("udp_profile_lidar", layout.get("udp_profile_lidar")),
+        "columns": columns,
+        "rows": rows,
+        "columns_x_rows": f"{columns} x {rows}",
+    }
+
+
+def _pcap_packets(path: Path) -> int:
+    """Records in a libpcap file, from the record headers alone (payloads are skipped)."""
+    size = path.stat().st_size
+    with open(path, "rb") as handle:
+        header = handle.read(24)
+        order = _PCAP_MAGIC.get(header[:4])
+        if len(header) < 24 or order is None:
+            raise ScanFormatError(
+                f"{path}: not a libpcap file (magic {header[:4].hex() or 'none'}); expected "
+                "an Ouster recording saved as .pcap"
+            )
+        count, offset = 0, 24
+        while offset + 16 <= size:
+            handle.seek(offset)
+            record = handle.read(16)
+            (captured,) = struct.unpack(f"{order}I", record[8:12])
+            offset += 16 + captured
+            if offset > size:
+                raise ScanFormatError(
+                    f"{path}: record {count} claims {captured} bytes past the end of the file "
+                    "(truncated recording?)"
+                )
+            count += 1
+    return count
 
 
 def _model_facts(path: Path) -> dict[str, Any]:

@@ -13,6 +13,7 @@ from typing import Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from ..index import INDEX_TYPES
@@ -290,22 +291,26 @@ def index_export_milvus(
 @app.command()
 def info(
     file: Path = typer.Argument(
-        ..., readable=False, help="A model (.onnx), database (.faiss), bag or scan."
+        ..., readable=False, help="A model (.onnx), database (.faiss), bag, Ouster pcap or scan."
     ),
     format: str | None = typer.Option(None, "--format", help="Read FILE as this scan format."),
     topic: str | None = typer.Option(None, "--topic", help="PointCloud2 topic of a bag."),
+    metadata: Path | None = typer.Option(
+        None, "--metadata", readable=False, help="Ouster sensor .json (default: beside the pcap)."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the facts as JSON."),
 ) -> None:
-    """Describe a model (sidecar, inputs/outputs), database (count, dim, type, model) or scan.
+    """Describe a model (sidecar, inputs/outputs), database (count, dim, type, model), bag,
+    Ouster pcap (sensor, columns x rows, frames) or scan.
 
     Examples:
       pnpgap info model.onnx
       pnpgap info map/index.faiss --json
-      pnpgap info 000000.bin
+      pnpgap info drive.pcap --metadata drive.json
     """
     from ..file_info import describe_file
 
-    facts = describe_file(file, format=format, topic=topic)
+    facts = describe_file(file, format=format, topic=topic, metadata=metadata)
     if as_json:
         _print_json(facts)
         return
@@ -313,7 +318,7 @@ def info(
     table.add_column("key", style="bold")
     table.add_column("value")
     for key, value in _flatten(facts):
-        table.add_row(key, value)
+        table.add_row(escape(key), escape(value))  # "[ouster]" in a hint is text, not markup
     Console().print(table)
 
 
