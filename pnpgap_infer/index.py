@@ -66,7 +66,6 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from ._faiss_check import check_faiss_bytes
 from ._index_files import (
     DATABASE_KIND,
     FORMAT_VERSION,
@@ -78,7 +77,6 @@ from ._index_files import (
     generation_pattern,
     link_current_faiss,
     map_model_path,
-    parse_ids,
     read_data_files,
     read_manifest,
     remove_other_generations,
@@ -91,10 +89,9 @@ from ._index_metadata import (
     NO_SEGMENT,
     MetadataColumns,
     encode_metadata,
-    parse_metadata,
     pose_columns,
 )
-from ._index_npz import check_npz
+from ._index_restore import restore_generation
 from ._index_spec import INDEX_TYPES, IndexSpec
 from .contract import DESCRIPTOR_DIM, METRIC
 from .errors import ConcurrentWriteError, IndexMismatchError, ModelContractError
@@ -878,58 +875,15 @@ class PlaceDatabase:
     def _restore(
         self, manifest_path: Path, manifest: dict[str, Any], payloads: dict[str, bytes]
     ) -> None:
-        faiss = _faiss()
-        count = int(manifest["count"])
-        files = manifest["files"]
-        faiss_path = manifest_path.parent / files["faiss"]["name"]
-        # Every length in the file is checked against its real bytes before FAISS allocates.
-        check_faiss_bytes(faiss_path, payloads["faiss"], self._dim, count)
-        try:
-            index = faiss.deserialize_index(np.frombuffer(payloads["faiss"], dtype=np.uint8))
-        except (RuntimeError, MemoryError) as err:
-            raise IndexMismatchError(f"{faiss_path}: not a readable FAISS index ({err})") from err
-        if index.d != self._dim or index.metric_type != faiss.METRIC_INNER_PRODUCT:
-            raise IndexMismatchError(
-                f"{faiss_path}: FAISS index is {index.d}-d with metric {index.metric_type}, the "
-                f"manifest says {self._dim}-d inner product"
-            )
-        if index.ntotal != count:
-            raise IndexMismatchError(
-                f"{faiss_path}: holds {index.ntotal} descriptors, the manifest says {count}"
-            )
-        ids = parse_ids(
-            manifest_path.parent / files["ids"]["name"],
-            payloads["ids"],
-            count,
-            int(manifest["format_version"]),
+        verification = None if self._signatures is None else self._signatures.spec
+        restored = restore_generation(
+            _faiss(), manifest_path, manifest, payloads, self._dim, verification
         )
-        columns = parse_metadata(
-            manifest_path.parent / files["metadata"]["name"],
-            payloads["metadata"],
-            count,
-            int(manifest["format_version"]),
-        )
-        signatures: SignatureStore | None = None
-        if self._signatures is not None:
-            signature_path = manifest_path.parent / files["signatures"]["name"]
-            spec = self._signatures.spec
-            cells = (count, spec.scan_context.num_rings, spec.scan_context.num_sectors)
-            check_npz(
-                signature_path,
-                payloads["signatures"],
-                {
-                    "contexts": ("u", cells),
-                    "present": ("b", (count,)),
-                    "offsets": ("i", (count + 1,)),
-                    "points": ("i", (None, 3)),
-                },
-            )
-            signatures = SignatureStore.decode(signature_path, payloads["signatures"], count, spec)
-        self._index = index
-        self._ids = ids
-        self._rows = {scan_id: row for row, scan_id in enumerate(ids)}
-        self._columns = columns
-        self._signatures = signatures
+        self._index = restored.index
+        self._ids = restored.ids
+        self._rows = {scan_id: row for row, scan_id in enumerate(restored.ids)}
+        self._columns = restored.columns
+        self._signatures = restored.signatures
         self._generation = int(manifest["generation"])
         self.path = manifest_path.with_suffix(".faiss")
 
