@@ -126,10 +126,11 @@ class ClosureDetector:
         known = self.poses.get(row)
         if known is not None:
             return known
-        full = self.recognizer.database.place_pose(row)
-        if full is not None:
-            return full
-        stored = self.recognizer.database.match_at(row, 1.0).pose
+        # match_at, not place_pose: every place backend (FAISS map, fleet store) has it.
+        match = self.recognizer.database.match_at(row, 1.0)
+        if match.place_pose is not None:
+            return match.place_pose
+        stored = match.pose
         if stored is None or not np.isfinite(stored).all():
             return None
         matrix = np.eye(4)

@@ -404,7 +404,7 @@ def _stored_place_poses(detector: ClosureDetector) -> dict[int, npt.NDArray[np.f
     database = detector.recognizer.database
     poses: dict[int, npt.NDArray[np.float64]] = {}
     for row in sorted({closure.place_row for closure in detector.closures} - set(detector.poses)):
-        pose = database.place_pose(row)
+        pose = database.match_at(row, 1.0).place_pose  # in every place backend
         if pose is not None:
             poses[row] = pose
     return poses
