@@ -61,9 +61,10 @@ REFERENCE_PARAMS = {
 # Constructor arguments that make each model the one the paper compared: the authors' factory
 # feeds OverlapTransformer a 3 x 256 x 256 BEV image.
 MODEL_HPARAMS: dict[str, dict[str, Any]] = {"overlap_transformer": {"projection": "bev"}}
-# Speed targets for the PNPGAP runtime on a 2-core CPU, 20 scans x 10k points per batch.
-TARGET_ORT_MS = 40.0
-TARGET_SPEEDUP = 5.0
+# Speed targets for the PNPGAP runtime, 20 scans x 10k points per batch: fp32 within this
+# factor of the FLOP limit measured here, and a reduced precision this much faster than fp32.
+TARGET_FP32_OVER_LIMIT = 1.3
+TARGET_REDUCED_SPEEDUP = 1.5
 # Fewest untimed calls per model: lazy allocations and kernel choice settle within a few; CUDA
 # also compiles kernels and grows its allocator on the first calls.
 MIN_WARMUP = 3
@@ -273,6 +274,7 @@ def _time_onnx(
         "inter_op_threads": int(options.inter_op_num_threads),
         "pool_threads_started": (after - before) if before is not None and after else None,
         "workers": workers,
+        "point_chunks": runtime.chunk_points,
     }
     warmup = effective_warmup(config)
     timing = time_call(lambda: runtime.embed(batch), repeats=config.repeats, warmup=warmup)
@@ -288,7 +290,84 @@ def _ort_label(precision: str, used: dict[str, Any], name: str = "") -> str:
     else:
         intra_text = str(intra)
     file_part = f" {name}" if name else ""
-    return f"onnxruntime {precision}{file_part} (threads={intra_text}, workers={used['workers']})"
+    chunks = used.get("point_chunks")
+    mode = f" point-chunked {chunks}" if chunks else (" one-shot" if "point_chunks" in used else "")
+    return (
+        f"onnxruntime {precision}{file_part}{mode} "
+        f"(threads={intra_text}, workers={used['workers']})"
+    )
+
+
+def _time_variants(
+    model_path: Path,
+    pgap_model: Any,
+    batch: npt.NDArray[np.float32],
+    config: RuntimeConfig,
+    folder: Path,
+) -> tuple[list[dict[str, Any]], dict[str, Any], list[str]]:
+    """Rows for every precision x evaluation mode of the exported PNPGAP, and the FLOP limit.
+
+    Each variant runs with ``threads`` intra-op threads and one worker, and (for threads > 1)
+    with one thread per worker in ``threads`` workers.
+    """
+    from pnpgap_infer.meta import read_model_meta
+
+    from .runtime_precisions import gemm_call, interleaved, load_variant, model_flops, variants
+
+    meta = read_model_meta(model_path)
+    calibration = batch[: min(8, batch.shape[0])]
+    found, notes = variants(model_path, calibration)
+    threads = config.threads or 1
+    params = _param_count(pgap_model)
+    loaded = []
+    for variant in found:
+        for workers in (1, threads) if threads > 1 else (1,):
+            runtime, used = load_variant(
+                variant, meta, threads=config.threads if workers == 1 else 1, workers=workers
+            )
+            loaded.append((variant, runtime, used))
+    gemm, gemm_flops, gemm_text = gemm_call(folder, threads)
+    calls: list[Callable[[], object]] = [
+        (lambda r=runtime: r.embed(batch)) for _, runtime, _ in loaded
+    ]
+    timings = interleaved([*calls, gemm], repeats=config.repeats, warmup=effective_warmup(config))
+    rows = []
+    for (variant, _, used), timing in zip(loaded, timings, strict=False):
+        row = _row("pgap", _ort_label(variant.precision, used), "cpu", params, timing, threads=used)
+        row["precision"] = variant.precision
+        row["precision_note"] = variant.note
+        rows.append(row)
+    flops = model_flops(pgap_model, config.batch, config.points)
+    gemm_ms = [timings[-1].median_ms, timings[-1].min_ms]
+    scale = flops / gemm_flops
+    gemm_timing = timings[-1]
+    limit = Timing(
+        repeats=gemm_timing.repeats,
+        **{
+            name: getattr(gemm_timing, name) * scale
+            for name in ("mean_ms", "median_ms", "std_ms", "min_ms", "max_ms", "p90_ms")
+        },
+    )
+    gflops = gemm_flops / (gemm_ms[0] * 1e-3) / 1e9
+    flop_limit = {
+        "gemm": gemm_text,
+        "gflops_median": gflops,
+        "gflops_best": gemm_flops / (gemm_ms[1] * 1e-3) / 1e9,
+        "gflop_per_batch": flops / 1e9,
+        "limit_ms": limit.median_ms,
+        "cores": threads,
+    }
+    limit_row = _row(
+        "pgap",
+        f"FLOP limit ({flops / 1e9:.2f} GFLOP at {gflops:.0f} GFLOP/s fp32 GEMM here)",
+        "cpu",
+        params,
+        limit,
+        threads={"intra_op_threads": 1, "inter_op_threads": 1, "workers": threads},
+    )
+    limit_row["precision"] = "limit"
+    rows.append(limit_row)
+    return rows, flop_limit, notes
 
 
 def _time_extra_onnx(
@@ -371,6 +450,8 @@ def run_runtime(config: RuntimeConfig, *, show_progress: bool = False) -> dict[s
     batch = _synthetic_batch(config.batch, config.points, config.seed)
     rows: list[dict[str, Any]] = []
     e2e: dict[str, Any] | None = None
+    flop_limit: dict[str, Any] | None = None
+    notes: list[str] = []
     with _torch_threads(config.threads), tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         pgap_model = None
@@ -397,19 +478,10 @@ def run_runtime(config: RuntimeConfig, *, show_progress: bool = False) -> dict[s
             )
         if config.onnx and pgap_model is not None:
             model_path = _export_pgap(pgap_model, folder, config.points)
-            threads = config.threads or 1
-            for workers in (1, threads) if threads > 1 else (1,):
-                timing, used = _time_onnx(model_path, batch, config, workers)
-                rows.append(
-                    _row(
-                        "pgap",
-                        _ort_label("fp32", used),
-                        "cpu",
-                        _param_count(pgap_model),
-                        timing,
-                        threads=used,
-                    )
-                )
+            variant_rows, flop_limit, notes = _time_variants(
+                model_path, pgap_model, batch, config, folder
+            )
+            rows += variant_rows
             if config.end_to_end:
                 e2e = _end_to_end(model_path, folder, config)
         if pgap_model is not None:
@@ -432,7 +504,9 @@ def run_runtime(config: RuntimeConfig, *, show_progress: bool = False) -> dict[s
         },
         "models": rows,
         "end_to_end": e2e,
-        "targets": _targets(rows),
+        "flop_limit": flop_limit,
+        "precision_notes": notes,
+        "targets": _targets(rows, flop_limit),
     }
     result["tables"] = [t.to_dict() for t in runtime_tables(result)]
     return result
@@ -466,23 +540,52 @@ def _row(
     }
 
 
-def _targets(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """The speed targets (module constants), for the onnxruntime rows against torch eager."""
+def _targets(rows: list[dict[str, Any]], flop_limit: dict[str, Any] | None) -> dict[str, Any]:
+    """The speed targets (module constants) for the onnxruntime rows of this run."""
     torch_ms = rows[0]["time"]["median_ms"]
-    ort = [r for r in rows if r["backend"].startswith("onnxruntime")]
-    if not ort:
+    ort = [r for r in rows if r["backend"].startswith("onnxruntime") and r.get("precision")]
+    fp32 = [r for r in ort if r["precision"] == "fp32"]
+    if not fp32 or flop_limit is None:
         return {}
-    best = min(ort, key=lambda r: r["time"]["median_ms"])
+    best = min(fp32, key=lambda r: r["time"]["median_ms"])
     best_ms = best["time"]["median_ms"]
-    return {
-        "best_onnxruntime_backend": best["backend"],
-        "best_onnxruntime_median_ms": best_ms,
-        "max_ms": TARGET_ORT_MS,
-        "meets_max_ms": best_ms <= TARGET_ORT_MS,
-        "speedup_vs_torch_eager": torch_ms / best_ms,
-        "min_speedup": TARGET_SPEEDUP,
-        "meets_min_speedup": torch_ms / best_ms >= TARGET_SPEEDUP,
+    targets: dict[str, Any] = {
+        "best_fp32_backend": best["backend"],
+        "best_fp32_median_ms": best_ms,
+        "flop_limit_ms": flop_limit["limit_ms"],
+        "fp32_over_limit": best_ms / flop_limit["limit_ms"],
+        "max_fp32_over_limit": TARGET_FP32_OVER_LIMIT,
+        "meets_fp32": best_ms <= TARGET_FP32_OVER_LIMIT * flop_limit["limit_ms"],
+        "fp32_speedup_vs_torch_eager": torch_ms / best_ms,
     }
+    reduced = [r for r in ort if r["precision"] not in ("fp32", "limit")]
+    if reduced:
+        fastest = min(reduced, key=lambda r: r["time"]["median_ms"])
+        speedup = best_ms / fastest["time"]["median_ms"]
+        targets.update(
+            best_reduced_backend=fastest["backend"],
+            best_reduced_median_ms=fastest["time"]["median_ms"],
+            reduced_speedup_vs_fp32=speedup,
+            min_reduced_speedup=TARGET_REDUCED_SPEEDUP,
+            meets_reduced=speedup >= TARGET_REDUCED_SPEEDUP,
+        )
+    return targets
+
+
+def _targets_text(targets: dict[str, Any], notes: list[str]) -> str:
+    text = (
+        f" Targets: best fp32 within {targets['max_fp32_over_limit']:.1f}x of the FLOP limit: "
+        f"{'met' if targets['meets_fp32'] else 'NOT met'} ({targets['best_fp32_median_ms']:.1f} "
+        f"ms = {targets['fp32_over_limit']:.2f}x of {targets['flop_limit_ms']:.1f} ms, "
+        f"{targets['fp32_speedup_vs_torch_eager']:.1f}x torch eager)"
+    )
+    if "reduced_speedup_vs_fp32" in targets:
+        text += (
+            f"; reduced precision >= {targets['min_reduced_speedup']:.1f}x fp32: "
+            f"{'met' if targets['meets_reduced'] else 'NOT met'} (best "
+            f"{targets['best_reduced_backend']}: {targets['reduced_speedup_vs_fp32']:.2f}x)"
+        )
+    return text + "." + "".join(f" {note}." for note in notes)
 
 
 def runtime_tables(result: dict[str, Any]) -> list[Table]:
@@ -549,12 +652,7 @@ def runtime_tables(result: dict[str, Any]) -> list[Table]:
             title=tables[0].title,
             columns=tables[0].columns,
             rows=tables[0].rows,
-            note=note + f" Targets: onnxruntime <= {targets['max_ms']:.0f} ms: "
-            f"{'met' if targets['meets_max_ms'] else 'NOT met'} "
-            f"({targets['best_onnxruntime_median_ms']:.1f} ms); >= "
-            f"{targets['min_speedup']:.0f}x torch eager: "
-            f"{'met' if targets['meets_min_speedup'] else 'NOT met'} "
-            f"({targets['speedup_vs_torch_eager']:.1f}x).",
+            note=note + _targets_text(targets, result.get("precision_notes") or []),
         )
     e2e = result.get("end_to_end")
     if e2e:

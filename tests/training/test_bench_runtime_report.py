@@ -47,7 +47,29 @@ def test_threads_are_read_back_from_the_libraries(tiny_result: dict[str, object]
     rows = tiny_result["models"]
     extra = [r for r in rows if "model.onnx" in r["backend"]]  # type: ignore[union-attr]
     assert len(extra) == 1
-    assert extra[0]["backend"] == "onnxruntime fp32 model.onnx (threads=1, workers=1)"
+    assert (
+        extra[0]["backend"]
+        == "onnxruntime fp32 model.onnx point-chunked 4096 (threads=1, workers=1)"
+    )
+
+
+def test_precisions_and_modes_side_by_side_with_the_flop_limit(
+    tiny_result: dict[str, object],
+) -> None:
+    backends = [r["backend"] for r in tiny_result["models"]]  # type: ignore[union-attr]
+    for part in ("fp32 one-shot", "fp32 point-chunked", "int8 QDQ point-chunked", "FLOP limit"):
+        assert any(part in b for b in backends), part
+    assert backends[0] == "torch eager"
+    limit = tiny_result["flop_limit"]
+    # 2 FLOPs per multiply-add: per point 3*64 + 64*64 + 64*64 + 64*128 + 128*16 + 16*16 + 16.
+    per_point = 3 * 64 + 64 * 64 + 64 * 64 + 64 * 128 + 128 * 16 + 16 * 16 + 16
+    assert limit["gflop_per_batch"] == pytest.approx(  # type: ignore[index]
+        2 * (2 * 128 * per_point + 2 * 272 * 256) / 1e9
+    )
+    targets = tiny_result["targets"]
+    assert {"fp32_over_limit", "reduced_speedup_vs_fp32"} <= set(targets)  # type: ignore[arg-type]
+    notes = " ".join(tiny_result["precision_notes"])  # type: ignore[arg-type]
+    assert "bf16" in notes and "fp16" in notes
 
 
 def test_every_model_gets_the_same_warmups_and_a_preprocessing_split(
