@@ -1,4 +1,4 @@
-"""FAISS search latency, memory and recall versus database size for the index types we ship.
+"""Search latency, memory and recall versus database size: FAISS indexes and Milvus Lite.
 
 The database holds random unit vectors (256-d, the descriptor contract); each query is a
 noisy copy of one database row (cosine about 0.7 to it, about 0 to the rest), so its exact
@@ -9,6 +9,14 @@ neighbouring scans are correlated, usually do better.
 Per database size and index type: build time, serialized index size, single-query latency
 (one query per call, as a robot asks; median and p90), batched throughput, recall@1 against
 exact flat search and the rate at which the true source row comes first.
+
+Backends (``backends``): ``faiss-flat``, ``faiss-hnsw``, ``faiss-ivf`` (the local database's
+indexes) and ``milvus-lite`` (a fleet map, :class:`pnpgap_infer.fleet.MilvusPlaceDatabase`, on
+Milvus Lite with an HNSW index of the same M / efConstruction / ef as FAISS HNSW). For Milvus
+"build" is the upserts through the backend plus the flush and index build, "size" the Milvus
+Lite folder on disk, and the single-query latency is ``search_rows`` of the backend (what the
+recognizer calls: the entities come back with it); the batched figure sends 100 queries per
+request to the client.
 """
 
 from __future__ import annotations
@@ -25,11 +33,12 @@ import numpy.typing as npt
 
 from .report import Table, Timing, machine_info
 
-__all__ = ["INDEX_TYPES", "QueryScalingConfig", "run_query_scaling"]
+__all__ = ["BACKENDS", "INDEX_TYPES", "QueryScalingConfig", "run_query_scaling"]
 
 logger = logging.getLogger(__name__)
 
 INDEX_TYPES = ("flat", "hnsw", "ivf")
+BACKENDS = ("faiss-flat", "faiss-hnsw", "faiss-ivf", "milvus-lite")
 DEFAULT_SIZES = (1_000, 10_000, 100_000)
 MILLION = 1_000_000
 
@@ -51,6 +60,8 @@ class QueryScalingConfig:
         ivf_nprobe: IVF cells visited per query.
         threads: FAISS OpenMP threads; ``None`` keeps FAISS's default.
         seed: seed of the random vectors.
+        backends: when given, what to measure instead of ``index_types``: any of
+            :data:`BACKENDS` (``milvus-lite`` needs the ``fleet`` extra).
     """
 
     sizes: tuple[int, ...] = DEFAULT_SIZES
@@ -67,8 +78,15 @@ class QueryScalingConfig:
     ivf_nprobe: int = 8
     threads: int | None = None
     seed: int = 0
+    backends: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        unknown_backends = [b for b in self.backends if b not in BACKENDS]
+        if unknown_backends:
+            raise ValueError(f"unknown backend(s) {unknown_backends}; choose from {BACKENDS}")
+        if self.backends:
+            faiss_kinds = tuple(b.split("-", 1)[1] for b in self.backends if b.startswith("faiss-"))
+            object.__setattr__(self, "index_types", faiss_kinds or ("flat",))
         if not self.sizes or min(self.sizes) < 1:
             raise ValueError(f"sizes must be a non-empty list of values >= 1, got {self.sizes}")
         unknown = [t for t in self.index_types if t not in INDEX_TYPES]
@@ -188,6 +206,94 @@ def _measure(
     )
 
 
+def _measure_milvus(
+    database: npt.NDArray[np.float32],
+    queries: npt.NDArray[np.float32],
+    sources: npt.NDArray[np.int64],
+    exact_top1: npt.NDArray[np.int64],
+    config: QueryScalingConfig,
+) -> dict[str, Any]:
+    """The ``milvus-lite`` row: a fleet map in a temporary Milvus Lite file."""
+    import tempfile
+    from pathlib import Path
+
+    from pnpgap_infer.fleet import MilvusPlaceDatabase, place_key
+
+    size, dim = database.shape
+    with tempfile.TemporaryDirectory(prefix="pnpgap-milvus-bench-") as work:
+        path = Path(work) / "bench.db"
+        start = time.perf_counter()
+        fleet = MilvusPlaceDatabase.open(
+            f"milvus-lite:{path}?timeout=600",
+            descriptor_dim=dim,
+            verification=None,
+            index_type="HNSW",
+            hnsw_m=config.hnsw_m,
+            hnsw_ef_construction=config.hnsw_ef_construction,
+        )
+        fleet.search_ef = config.hnsw_ef_search
+        chunk = 10_000
+        for first in range(0, size, chunk):
+            stop = min(size, first + chunk)
+            count = stop - first
+            fleet.upsert_rows(
+                database[first:stop],
+                [str(row) for row in range(first, stop)],
+                positions=np.full((count, 3), np.nan),
+                orientations=np.full((count, 4), np.nan),
+                stamps=np.full(count, np.nan),
+                segments=np.full(count, np.iinfo(np.int32).min, dtype=np.int64),
+                stage2=[None] * count,
+                seqs=np.arange(first, stop, dtype=np.int64),
+            )
+        fleet.flush()
+        fleet.close()
+        # Reopened, the collection loads its sealed, indexed segments.
+        fleet = MilvusPlaceDatabase.open(f"milvus-lite:{path}?timeout=600", create=False)
+        fleet.search_ef = config.hnsw_ef_search
+        build_s = time.perf_counter() - start
+        size_bytes = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+        keys = {
+            key: row
+            for row, key in enumerate(
+                place_key("robot0", "session0", str(row)) for row in range(size)
+            )
+        }
+        for row in queries[:8]:
+            fleet.search_rows(row, config.k)  # warm-up
+        samples = []
+        for row in queries[: config.latency_queries]:
+            start = time.perf_counter()
+            fleet.search_rows(row, config.k)
+            samples.append((time.perf_counter() - start) * 1e3)
+        single = Timing.from_samples(samples)
+        client = fleet._client  # the raw client: one request of many queries
+        start = time.perf_counter()
+        top1 = np.empty(len(queries), dtype=np.int64)
+        for first in range(0, len(queries), 100):
+            hits = client.search(
+                fleet.target.collection,
+                data=queries[first : first + 100].tolist(),
+                anns_field="descriptor",
+                limit=config.k,
+                search_params={"metric_type": "IP", "params": {"ef": config.hnsw_ef_search}},
+            )
+            top1[first : first + len(hits)] = [keys[int(h[0].id)] if h else -1 for h in hits]
+        batch_ms = (time.perf_counter() - start) * 1e3
+        fleet.close()
+    return {
+        "size": size,
+        "index": "milvus-lite",
+        "params": "HNSW " + _index_params("hnsw", size, config),
+        "build_s": build_s,
+        "index_bytes": size_bytes,
+        "single_query": single.to_dict(),
+        "batch_query_ms_per_query": batch_ms / len(queries),
+        "recall_at_1_vs_exact": float(np.mean(top1 == exact_top1)),
+        "source_top1_rate": float(np.mean(top1 == sources)),
+    }
+
+
 def run_query_scaling(config: QueryScalingConfig, *, show_progress: bool = False) -> dict[str, Any]:
     """Measure every (size, index type) pair; returns a JSON-ready result with ``tables``."""
     import faiss
@@ -210,6 +316,9 @@ def run_query_scaling(config: QueryScalingConfig, *, show_progress: bool = False
                 exact = top1
             if kind in config.index_types:
                 rows.append(row)
+        if "milvus-lite" in config.backends and exact is not None:
+            logger.info("query scaling: milvus-lite over %d vectors", size)
+            rows.append(_measure_milvus(database, queries, sources, exact, config))
         del database
     result: dict[str, Any] = {
         "benchmark": "query_scaling",
@@ -243,7 +352,7 @@ def query_scaling_tables(result: dict[str, Any]) -> list[Table]:
     cfg = result["config"]
     return [
         Table(
-            title=f"FAISS query scaling ({cfg['dim']}-d unit vectors, k={cfg['k']})",
+            title=f"Query scaling ({cfg['dim']}-d unit vectors, k={cfg['k']})",
             columns=(
                 "database",
                 "index",

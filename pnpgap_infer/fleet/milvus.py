@@ -40,6 +40,7 @@ import json
 import logging
 import math
 import os
+import threading
 import time
 from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
@@ -137,6 +138,7 @@ class MilvusPlaceDatabase:
         self._verification = verification
         self.score_calibration: ScoreCalibration = DEFAULT_CALIBRATION
         self._cache: OrderedDict[int, dict[str, Any]] = OrderedDict()
+        self._cache_lock = threading.Lock()  # queries may run in threads beside an add
         self._recent: deque[int] = deque(maxlen=_RECENT_KEPT)
         self._newest_stamp: float | None = None
         self.index_params: dict[str, Any] = {}
@@ -428,8 +430,9 @@ class MilvusPlaceDatabase:
         if finite.size and robot == self.target.robot_id:
             newest = float(finite.max())
             self._newest_stamp = max(newest, self._newest_stamp or -math.inf)
-        for key in keys:
-            self._cache.pop(key, None)
+        with self._cache_lock:
+            for key in keys:
+                self._cache.pop(key, None)
         logger.debug("upserted %d place(s) into %s", len(keys), self.uri)
         return keys
 
@@ -704,7 +707,8 @@ class MilvusPlaceDatabase:
 
     def _entities(self, keys: Sequence[int]) -> list[dict[str, Any]]:
         """Entities of ``keys`` from the search cache, fetching the missing ones at once."""
-        missing = [k for k in keys if k not in self._cache]
+        with self._cache_lock:
+            missing = [k for k in keys if k not in self._cache]
         if missing:
             fields = [*_META_FIELDS, *_QUAT_FIELDS] + (["stage2"] if self._verification else [])
             name = self.target.collection
@@ -717,17 +721,19 @@ class MilvusPlaceDatabase:
                 self._remember(int(entity["pk"]), dict(entity))
         out = []
         for key in keys:
-            entity = self._cache.get(key)
+            with self._cache_lock:
+                entity = self._cache.get(key)
             if entity is None:
                 raise ValueError(f"{self.uri}: no place with row (key) {key}")
             out.append(entity)
         return out
 
     def _remember(self, key: int, entity: dict[str, Any]) -> None:
-        self._cache[key] = entity
-        self._cache.move_to_end(key)
-        while len(self._cache) > _CACHE_PLACES:
-            self._cache.popitem(last=False)
+        with self._cache_lock:
+            self._cache[key] = entity
+            self._cache.move_to_end(key)
+            while len(self._cache) > _CACHE_PLACES:
+                self._cache.popitem(last=False)
 
     def decode_stage2(
         self, entity: dict[str, Any]

@@ -185,6 +185,33 @@ def test_unreachable_server_is_one_line_within_the_timeout(
     assert uri in result.output and "Traceback" not in result.output
 
 
+def test_a_server_that_never_answers_fails_within_the_timeout() -> None:
+    """A port that accepts connections but never speaks gRPC (a hung or foreign service)."""
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(8)
+        uri = f"milvus://127.0.0.1:{silent.getsockname()[1]}/farm?timeout=1"
+        started = time.monotonic()
+        with pytest.raises(FleetConnectionError, match="timeout 1 s") as caught:
+            MilvusPlaceDatabase.open(uri)
+        assert time.monotonic() - started < 4
+        assert uri in str(caught.value)
+
+
+def test_query_scaling_measures_milvus_lite_beside_faiss() -> None:
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.query_scaling import QueryScalingConfig, run_query_scaling
+
+    config = QueryScalingConfig(
+        sizes=(300,), queries=20, latency_queries=3, backends=("faiss-hnsw", "milvus-lite")
+    )
+    rows = run_query_scaling(config)["results"]
+    assert [r["index"] for r in rows] == ["hnsw", "milvus-lite"]
+    assert rows[1]["recall_at_1_vs_exact"] >= 0.9 and rows[1]["single_query"]["median_ms"] > 0
+    with pytest.raises(ValueError, match="unknown backend"):
+        QueryScalingConfig(backends=("milvus",))
+
+
 def tree_scan(seed: int) -> npt.NDArray[np.float32]:
     rng = np.random.default_rng(seed)
     ground = np.column_stack([rng.uniform(-20, 20, (1500, 2)), rng.normal(0, 0.05, 1500)])

@@ -186,6 +186,12 @@ def query_scaling(
     sizes: str = typer.Option("1k,10k,100k", "--sizes", help="Database sizes, e.g. 1k,10k,100k."),
     million: bool = typer.Option(False, "--million", help="Add 1M (about 1 GB, minutes)."),
     index_types: str = typer.Option("flat,hnsw,ivf", "--index", help="Comma list of index types."),
+    backends: str | None = typer.Option(
+        None,
+        "--backend",
+        help="Comma list of faiss-flat, faiss-hnsw, faiss-ivf, milvus-lite (replaces --index; "
+        "milvus-lite needs the fleet extra).",
+    ),
     queries: int = typer.Option(1000, "--queries", min=1, help="Queries per database size."),
     latency_queries: int = typer.Option(
         200, "--latency-queries", min=1, help="Queries timed one call at a time."
@@ -206,6 +212,8 @@ def query_scaling(
         pnpgap bench query-scaling --million --index flat,hnsw
 
         pnpgap bench query-scaling --sizes 1k --queries 50 --latency-queries 10
+
+        pnpgap bench query-scaling --backend faiss-hnsw,milvus-lite --sizes 10k,100k
     """
     try:
         _checkout_on_path()
@@ -227,6 +235,7 @@ def query_scaling(
             threads=threads,
             ivf_nprobe=ivf_nprobe,
             hnsw_ef_search=hnsw_ef_search,
+            backends=tuple(b.strip() for b in (backends or "").split(",") if b.strip()),
         )
     except ValueError as err:
         raise typer.BadParameter(str(err)) from err
