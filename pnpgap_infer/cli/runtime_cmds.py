@@ -37,6 +37,32 @@ def _check_threads(value: int | None) -> int | None:
     return value
 
 
+def _query_pose(text: str) -> Any:
+    """``x y z qx qy qz qw`` or 12 KITTI numbers (commas or spaces) -> (4, 4) pose."""
+    from ..se3 import pose_parts, position_quaternion_to_matrix
+
+    try:
+        numbers = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError as err:
+        raise typer.BadParameter(f"expected numbers, found {text!r}") from err
+    if len(numbers) not in (7, 12):
+        raise typer.BadParameter(
+            f"expected 7 numbers 'x y z qx qy qz qw' or 12 (KITTI 3x4), found {len(numbers)}"
+        )
+    pose = numbers if len(numbers) == 7 else [numbers[0:4], numbers[4:8], numbers[8:12]]
+    try:
+        position, quaternion = pose_parts(pose, what="--pose")
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from err
+    return position_quaternion_to_matrix(position, quaternion)
+
+
+def _check_query_pose(value: str | None) -> str | None:
+    if value is not None:
+        _query_pose(value)
+    return value
+
+
 def _print_json(values: Any) -> None:
     typer.echo(json.dumps(values, indent=2))
 
@@ -181,6 +207,13 @@ def query(
     threads: int | None = typer.Option(
         None, "--threads", callback=_check_threads, help="onnxruntime intra-op threads."
     ),
+    query_pose: str | None = typer.Option(
+        None,
+        "--pose",
+        callback=_check_query_pose,
+        help="The query's map pose from odometry, 'x y z qx qy qz qw' or 12 KITTI numbers: "
+        "--json then gives each match's loop_closure (implied pose, drift).",
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the matches as JSON."),
 ) -> None:
     """Find the places in a database most similar to a scan.
@@ -212,7 +245,15 @@ def query(
         source=source,
     )
     if as_json:
-        _print_json([match.to_dict() for match in matches])
+        odometry = None if query_pose is None else _query_pose(query_pose)
+        rows = []
+        for match in matches:
+            values = match.to_dict()
+            if odometry is not None:
+                edge = match.loop_closure(odometry)
+                values["loop_closure"] = None if edge is None else edge.to_dict()
+            rows.append(values)
+        _print_json(rows)
         return
     stages = "two stages" if recognizer.verifies and verify is not False else "stage 1 only"
     table = Table(title=f"{source} vs {database} ({len(recognizer)} places, {stages})")

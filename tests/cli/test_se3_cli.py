@@ -64,6 +64,29 @@ def test_query_json_gives_the_stored_full_pose_of_a_kitti_built_map(
     facts = json.loads(out)
     assert (facts["places_with_position"], facts["places_with_orientation"]) == (4, 4)
     assert facts["format_version"] == 3
+    # With stored points the match is registered: --pose then gives the composed closure.
+    pytest.importorskip("small_gicp")
+    kept = tmp_path / "kept" / "index.faiss"
+    code, out = invoke(
+        "index", "build", str(folder), "--db", str(kept), "--model", str(model),
+        "--poses", str(tmp_path / "poses.kitti"), "--keep-points", "2000",
+    )  # fmt: skip
+    assert code == 0, out
+    drifted = poses[2].copy()
+    drifted[:3, 3] += (0.0, 0.5, 0.0)
+    pose_text = " ".join(f"{v:.12f}" for v in drifted[:3].reshape(-1))
+    scan = str(folder / "000002.bin")
+    code, out = invoke("query", scan, "--db", str(kept), "-k", "1", "--pose", pose_text, "--json")
+    assert code == 0, out
+    (match,) = json.loads(out)
+    closure = match["loop_closure"]
+    assert closure is not None and match["relative_pose"] is not None
+    np.testing.assert_allclose(closure["implied_query_pose"], poses[2], atol=1e-3)
+    assert closure["translation_error_m"] == pytest.approx(0.5, abs=1e-3)
+    code, out = invoke("query", scan, "--db", str(kept), "--pose", "1 2 3", "--json")
+    assert code == 2 and "expected 7 numbers" in out
+    code, out = invoke("query", scan, "--db", str(kept), "--pose", "0 0 0 0 0 0 0", "--json")
+    assert code == 2 and "zero norm" in out
 
 
 def write_pcap(path: Path, payloads: list[bytes]) -> Path:
