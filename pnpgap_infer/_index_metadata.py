@@ -24,7 +24,12 @@ import numpy.typing as npt
 
 from ._index_npz import check_npz
 from .errors import IndexMismatchError, PoseError
-from .se3 import NO_ORIENTATION, matrix_to_position_quaternion, position_quaternion_to_matrix
+from .se3 import (
+    NO_ORIENTATION,
+    matrix_to_position_quaternion,
+    position_quaternion_to_matrix,
+    unit_quaternions,
+)
 
 __all__ = [
     "NO_SEGMENT",
@@ -155,13 +160,9 @@ def pose_columns(
         quats = array[:, 3:]
         known = np.asarray(np.isfinite(quats).all(axis=1))
         if known.any():
-            rows = np.flatnonzero(known)
-            norms = np.linalg.norm(quats[known], axis=1)
-            if (norms < 1e-9).any():
-                bad = int(rows[np.flatnonzero(norms < 1e-9)[0]])
-                raise PoseError(f"poses: row {bad} has a zero quaternion (qx qy qz qw)")
-            unit = quats[known] / norms[:, None]
-            orientations[known] = np.where(unit[:, 3:] < 0, -unit, unit)  # canonical qw >= 0
+            # Unknown rows become identity for the check, so an error names the caller's row.
+            filled = np.where(known[:, None], quats, [0.0, 0.0, 0.0, 1.0])
+            orientations[known] = unit_quaternions(filled, what="poses")[known]
         orientations[~np.isfinite(positions).all(axis=1)] = NO_ORIENTATION
         return positions, orientations
     raise PoseError(
@@ -215,6 +216,12 @@ def parse_metadata(path: Path, data: bytes, count: int, format_version: int) -> 
         orientations = np.full((count, 4), np.nan)
     orientations = orientations.astype(np.float64)
     known = np.isfinite(orientations).all(axis=1)
+    partial = np.flatnonzero(~known & ~np.isnan(orientations).all(axis=1))
+    if len(partial):
+        raise IndexMismatchError(
+            f"{path}: orientation of place {int(partial[0])} is "
+            f"{orientations[partial[0]].tolist()}; expected four finite numbers or four NaN"
+        )
     norms = np.full(count, 1.0)
     norms[known] = np.linalg.norm(orientations[known], axis=1)
     off = np.flatnonzero(np.abs(norms - 1.0) > 1e-6)

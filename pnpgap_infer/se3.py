@@ -28,6 +28,7 @@ __all__ = [
     "matrix_to_position_quaternion",
     "pose_parts",
     "position_quaternion_to_matrix",
+    "unit_quaternions",
 ]
 
 #: The quaternion stored for a place whose orientation is unknown.
@@ -105,17 +106,31 @@ def position_quaternion_to_matrix(
         )
     if not (np.isfinite(xyz2).all() and np.isfinite(quat2).all()):
         raise PoseError(f"{what}: positions and quaternions must be finite")
-    norms = np.linalg.norm(quat2, axis=1)
-    if (norms < 1e-9).any():
-        raise PoseError(
-            f"{what}: quaternion {int(np.flatnonzero(norms < 1e-9)[0])} has zero norm "
-            "(expected qx qy qz qw)"
-        )
     matrices = np.tile(np.eye(4), (len(xyz2), 1, 1))
     if len(xyz2):
-        matrices[:, :3, :3] = rotations_of(quat2)
+        matrices[:, :3, :3] = rotations_of(unit_quaternions(quat2, what=what))
         matrices[:, :3, 3] = xyz2
     return matrices[0] if single else matrices
+
+
+def unit_quaternions(quaternions: npt.ArrayLike, *, what: str = "pose") -> npt.NDArray[np.float64]:
+    """(M, 4) finite quaternions ``qx qy qz qw`` -> unit length with ``qw >= 0``.
+
+    Scaled by the largest component first, so huge values (1e200) do not overflow the norm.
+
+    Raises:
+        PoseError: a quaternion of (near) zero norm (its row is named).
+    """
+    quats = np.asarray(quaternions, dtype=np.float64).reshape(-1, 4)
+    scale = np.abs(quats).max(axis=1, initial=0.0)
+    scaled = quats / np.where(scale > 0, scale, 1.0)[:, None]
+    norms = np.linalg.norm(scaled, axis=1)
+    # norm < 1e-9 without overflow: the scaled norm lies in [1, 2] (0 for a zero quaternion)
+    zero = np.flatnonzero(scale < 1e-9 / np.maximum(norms, 1.0))
+    if len(zero):
+        raise PoseError(f"{what}: quaternion {int(zero[0])} has zero norm (expected qx qy qz qw)")
+    unit: npt.NDArray[np.float64] = scaled / norms[:, None]
+    return np.asarray(np.where(unit[:, 3:] < 0, -unit, unit), dtype=np.float64)
 
 
 def has_orientation(quaternions: npt.ArrayLike) -> npt.NDArray[np.bool_]:
@@ -158,8 +173,7 @@ def pose_parts(
         position_quaternion_to_matrix(array[:3], array[3:], what=what)  # checks both parts
         # The quaternion is kept as given (normalised, qw >= 0): a matrix round trip would
         # change its last bits.
-        unit = array[3:] / np.linalg.norm(array[3:])
-        return array[:3].copy(), -unit if unit[3] < 0 else unit
+        return array[:3].copy(), unit_quaternions(array[3:], what=what)[0]
     return matrix_to_position_quaternion(array, what=what)
 
 
@@ -278,8 +292,9 @@ def _check_matrices(stack: npt.NDArray[np.float64], what: str) -> None:
                 f"{what}: pose {bad} has last row {stack[bad, 3].tolist()}, expected [0, 0, 0, 1]"
             )
     rotations = stack[:, :3, :3]
-    error = np.abs(rotations @ rotations.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(rotations) if len(rotations) else np.empty(0)
+    with np.errstate(all="ignore"):  # huge entries overflow to inf, which the test refuses
+        error = np.abs(rotations @ rotations.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(rotations) if len(rotations) else np.empty(0)
     bad_rows = np.flatnonzero(
         (error > _ROTATION_TOLERANCE) | (np.abs(det - 1) > _ROTATION_TOLERANCE)
     )

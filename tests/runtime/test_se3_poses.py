@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pnpgap_infer.errors import IndexMismatchError, PoseError
 from pnpgap_infer.index import FORMAT_VERSION, PlaceDatabase
@@ -86,7 +88,7 @@ def test_pose_parts_reads_positions_quaternions_matrices_and_unknown() -> None:
     assert position.tolist() == [1, 2, 3] and not has_orientation(quaternion).any()
     given = np.array([0.1, -0.2, 0.3, -0.9])
     _, stored = pose_parts([1, 2, 3, *given])
-    np.testing.assert_array_equal(stored, -given / np.linalg.norm(given))  # exact, qw >= 0
+    np.testing.assert_allclose(stored, -given / np.linalg.norm(given), atol=1e-15)  # qw >= 0
     unknown = pose_parts(np.full((4, 4), np.nan))
     assert np.isnan(unknown[0]).all() and np.isnan(unknown[1]).all()
 
@@ -205,7 +207,7 @@ def test_bad_pose_arrays_are_refused_before_anything_is_added() -> None:
     with pytest.raises(PoseError, match="pose 2 has a 3x3 part that is not a rotation"):
         stack = np.stack([np.full((4, 4), np.nan), np.eye(4), np.diag([3.0, 3, 3, 1])])
         database.add(unit_rows(3), poses=stack)
-    with pytest.raises(PoseError, match="row 1 has a zero quaternion"):
+    with pytest.raises(PoseError, match="poses: quaternion 1 has zero norm"):
         database.add(unit_rows(2), poses=[[0, 0, 0, 0, 0, 0, 1], [0, 0, 0, 0, 0, 0, 0]])
     assert len(database) == 0
 
@@ -222,19 +224,45 @@ def test_a_stored_quaternion_that_is_not_unit_is_refused_on_load(tmp_path: Path)
     target = tmp_path / entry["name"]
     with np.load(target) as archive:
         arrays = {name: archive[name] for name in archive.files}
+
+    def forge(arrays: dict[str, npt.NDArray[np.float64]]) -> None:
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)  # type: ignore[arg-type]
+        target.write_bytes(buffer.getvalue())
+        entry["bytes"] = len(buffer.getvalue())
+        entry["sha256"] = hashlib.sha256(buffer.getvalue()).hexdigest()
+        manifest.write_text(json.dumps(facts))
+
     arrays["orientations"][1] *= 2.0
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    target.write_bytes(buffer.getvalue())
-    entry["bytes"] = len(buffer.getvalue())
-    entry["sha256"] = hashlib.sha256(buffer.getvalue()).hexdigest()
-    manifest.write_text(json.dumps(facts))
+    forge(arrays)
     with pytest.raises(IndexMismatchError, match="orientation of place 1 has norm 2") as caught:
         PlaceDatabase.load(manifest)
     assert str(target) in str(caught.value)
+    arrays["orientations"][1] = [np.nan, 0.0, 0.0, 1.0]
+    forge(arrays)
+    with pytest.raises(IndexMismatchError, match="expected four finite numbers or four NaN"):
+        PlaceDatabase.load(manifest)
     # A format-2 manifest cannot carry orientations: its arrays are positions only.
-    arrays["orientations"][1] /= 2.0
+    arrays["orientations"][1] = [0.0, 0.0, 0.0, 1.0]
+    forge(arrays)
     facts["format_version"] = 2
     manifest.write_text(json.dumps(facts))
     with pytest.raises(IndexMismatchError, match="expected the arrays"):
         PlaceDatabase.load(manifest)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), min_size=0, max_size=16))
+def test_any_pose_numbers_give_a_unit_canonical_pose_or_one_pose_error(values: list[float]) -> None:
+    shapes = {3: (3,), 7: (7,), 12: (3, 4), 16: (4, 4)}
+    array = np.asarray(values, dtype=np.float64)
+    if len(values) in shapes:
+        array = array.reshape(shapes[len(values)])
+    try:
+        position, quaternion = pose_parts(array)
+    except PoseError as err:
+        assert "\n" not in str(err) and str(err).startswith("pose: ")
+        return
+    assert position.shape == (3,) and quaternion.shape == (4,)
+    if has_orientation(quaternion).all():
+        assert abs(float(np.linalg.norm(quaternion)) - 1.0) < 1e-9 and quaternion[3] >= 0
