@@ -15,6 +15,7 @@ orientation". The array of positions keeps its file name ``poses`` so those file
 from __future__ import annotations
 
 import io
+import math
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,6 @@ from .errors import IndexMismatchError, PoseError
 from .se3 import (
     NO_ORIENTATION,
     matrix_to_position_quaternion,
-    position_quaternion_to_matrix,
     unit_quaternions,
 )
 
@@ -78,11 +78,24 @@ class MetadataColumns:
         self.count = stop
 
     def pose_matrix(self, row: int) -> npt.NDArray[np.float64] | None:
-        """(4, 4) map pose of ``row`` when both its position and orientation are known."""
-        position, quaternion = self.positions[row], self.orientations[row]
-        if not (np.isfinite(position).all() and np.isfinite(quaternion).all()):
+        """(4, 4) map pose of ``row`` when both its position and orientation are known.
+
+        Stored quaternions are unit length already (checked on add and load), so this is the
+        plain formula on Python floats: ~10x faster than the checked array conversion, and
+        every returned match pays it.
+        """
+        tx, ty, tz = self.positions[row].tolist()
+        x, y, z, w = self.orientations[row].tolist()
+        if not all(math.isfinite(v) for v in (tx, ty, tz, x, y, z, w)):
             return None
-        return position_quaternion_to_matrix(position, quaternion)
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), tx],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), ty],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), tz],
+                [0.0, 0.0, 0.0, 1.0],
+            ]
+        )
 
     def allowed_rows(
         self,
