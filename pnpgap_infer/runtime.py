@@ -159,9 +159,24 @@ def _load_point_sums(
     *,
     providers: Sequence[str],
     threads: int | None,
-) -> Any:
-    """The session of the point-sums graph beside ``model_path``, hash and IO checked."""
+) -> Any | None:
+    """The session of the point-sums graph beside ``model_path``, hash and IO checked.
+
+    None (with a warning) when the file is not there: a copy of ``model.onnx`` + sidecar
+    alone (a map folder's copy, a hand-copied deployment) still gives the same descriptors
+    through the one-shot graph, only slower for large scans. A file that is there but
+    unreadable, or of another model, is an error.
+    """
     path = model_path.with_name(spec.file)
+    if not path.exists():
+        logger.warning(
+            "%s: the point-sums graph %s named by %s is missing; running the one-shot graph "
+            "(same descriptors, slower for large scans); copy it beside the model to chunk",
+            model_path,
+            path.name,
+            _sidecar_name(model_path),
+        )
+        return None
     try:
         data = path.read_bytes()
     except OSError as err:
@@ -330,6 +345,8 @@ class DescriptorModel:
                 providers=list(session.get_providers()),
                 threads=threads,
             )
+            if sums_session is None:
+                spec = None
         model = cls(
             session,
             meta,

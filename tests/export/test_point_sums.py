@@ -82,13 +82,27 @@ def test_model_exported_before_loads_and_runs_one_shot(exported: Path, tmp_path:
     np.testing.assert_array_equal(model.embed(_scans(2)), reference.embed(_scans(2)))
 
 
-def test_missing_sums_graph_is_an_error_naming_the_file(exported: Path, tmp_path: Path) -> None:
-    lone = tmp_path / "model.onnx"
+def test_copy_without_the_sums_graph_runs_one_shot_with_a_warning(
+    exported: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # A map folder copies model.onnx + sidecar under another stem, without the sums graph.
+    lone = tmp_path / "index.model.onnx"
     shutil.copy(exported, lone)
     shutil.copy(exported.with_suffix(".json"), lone.with_suffix(".json"))
+    with caplog.at_level("WARNING"):
+        model = DescriptorModel.from_files(lone, threads=1)
+    assert not model.point_chunked
+    assert "model.sums.onnx named by index.model.json is missing" in caplog.text
+    reference = DescriptorModel.from_files(exported, threads=1)
+    np.testing.assert_allclose(model.embed(_scans(2)), reference.embed(_scans(2)), atol=1e-5)
+
+
+def test_unreadable_sums_graph_is_an_error_naming_the_file(exported: Path, tmp_path: Path) -> None:
+    shutil.copy(exported, tmp_path / "model.onnx")
+    shutil.copy(exported.with_suffix(".json"), tmp_path / "model.json")
+    (tmp_path / "model.sums.onnx").mkdir()
     with pytest.raises(ModelFileError, match=r"model\.sums\.onnx: cannot read the point-sums"):
-        DescriptorModel.from_files(lone, threads=1)
-    assert not DescriptorModel.from_files(lone, threads=1, point_chunks=False).point_chunked
+        DescriptorModel.from_files(tmp_path / "model.onnx", threads=1)
 
 
 def test_sums_graph_of_another_model_is_refused(exported: Path, tmp_path: Path) -> None:
