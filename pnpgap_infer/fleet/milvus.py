@@ -437,9 +437,18 @@ class MilvusPlaceDatabase:
         return keys
 
     def flush(self) -> None:
-        """Make every write durable on the server (Milvus seals its growing segments)."""
+        """Make every write durable on the server (Milvus seals its growing segments).
+
+        Milvus Lite builds a segment's vector index only when the collection is loaded, and
+        searches segments sealed after that by brute force; so on Milvus Lite a flush also
+        reloads the collection (indexes already built are read back, new ones built). A
+        Milvus server indexes sealed segments by itself.
+        """
         name = self.target.collection
         _call(self.target, "flush", lambda: self._client.flush(name))
+        if self.target.lite:
+            _call(self.target, "release_collection", lambda: self._client.release_collection(name))
+            _call(self.target, "load_collection", lambda: self._client.load_collection(name))
 
     def save(self, path: str | Path | None = None, *, replace: bool = False) -> Path | None:
         """Flush (a fleet map has no files to write); returns :attr:`path`.
@@ -878,10 +887,13 @@ def _call(target: MilvusTarget, what: str, request: Callable[[], _T]) -> _T:
 
 def _transient(err: BaseException) -> bool:
     """Connection-level failures (worth a retry), as opposed to refused requests."""
+    if "already exists" in str(err):
+        return False
     code = getattr(err, "code", None)
     text = str(err).lower()
-    return code in (1, 2) or any(
-        word in text for word in ("unavailable", "connect", "deadline", "timeout", "reset")
+    return code == 2 or any(
+        word in text
+        for word in ("unavailable", "connection", "deadline", "timed out", "timeout", "reset")
     )
 
 
@@ -945,7 +957,7 @@ def _create_collection(
                 properties=properties,
             ),
         )
-    except IndexMismatchError:
+    except (IndexMismatchError, FleetConnectionError):
         # Another process created it first: the checks that follow judge its settings.
         if not client.has_collection(name):
             raise

@@ -235,8 +235,6 @@ def test_recognizer_runs_its_loop_on_a_fleet_map(lite_file: Path, tiny_onnx_mode
     assert recognizer.save() == lite_file
     # The same collection, opened again, belongs to this model only.
     assert len(PlaceRecognizer(tiny_onnx_model, database=uri)) == 6
-    other = tiny_onnx_model.with_name("other.onnx")
-    other.write_bytes(tiny_onnx_model.read_bytes() + b"\0")
     with pytest.raises(IndexMismatchError):
         MilvusPlaceDatabase.open(uri, model_onnx_sha256="cc" * 32)
     with pytest.raises(IndexMismatchError, match="backend"):
@@ -278,12 +276,21 @@ def test_export_round_trip_keeps_ids_and_poses_exactly(lite_file: Path, tmp_path
     manifest = local_map(tmp_path / "map")
     uri = lite_uri(lite_file)
     assert export_to_milvus(tmp_path / "map", uri).count == 40
-    back = export_from_milvus(uri, tmp_path / "back").target
     original = PlaceDatabase.load(manifest)
+    positions, quaternions = original.place_poses()
+    # In Milvus: every number as stored locally, bit for bit.
+    stored = {e["scan_id"]: e for e in MilvusPlaceDatabase.open(uri, create=False).iterate()}
+    for row, scan_id in enumerate(original.scan_ids):
+        values = [stored[scan_id][name] for name in ("x", "y", "z", "qx", "qy", "qz", "qw")]
+        want = np.concatenate([positions[row], quaternions[row]])
+        np.testing.assert_array_equal(np.array(values, dtype=float), want)
+    back = export_from_milvus(uri, tmp_path / "back").target
     copy = PlaceDatabase.load(back)
     assert copy.scan_ids == original.scan_ids
-    for got, want in zip(copy.place_poses(), original.place_poses(), strict=True):
-        np.testing.assert_array_equal(got, want)
+    copy_positions, copy_quaternions = copy.place_poses()
+    np.testing.assert_array_equal(copy_positions, positions)
+    # The local add normalises quaternions again: the last bit may move (1 ulp).
+    np.testing.assert_allclose(copy_quaternions, quaternions, rtol=0, atol=4e-16)
     for row in range(40):
         a, b = original.match_at(row, 1.0), copy.match_at(row, 1.0)
         assert (a.timestamp, a.segment, a.pose) == (b.timestamp, b.segment, b.pose)
