@@ -136,7 +136,11 @@ def _quantize(fp32_path: Path, out_path: Path, scans: npt.NDArray[np.float32]) -
             quant_format=QuantFormat.QDQ,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
-            op_types_to_quantize=["Conv"],
+            # Relu quantised with its Conv: the quantiser then drops it (uint8 with zero point 0
+            # clamps at 0) and gives the Conv output the Relu's range, so onnxruntime chains
+            # QLinearConv -> QLinearConv. With Conv alone, every layer paid a Dequantize +
+            # Quantize pass between a Conv-output and a Relu-output range: 40 % of int8 time.
+            op_types_to_quantize=["Conv", "Relu"],
             per_channel=True,
             # The first layer sees raw coordinates (+-100 m): 8 bits round them to about 0.8 m,
             # which cost 5.5 points of Recall@1 on a trained model. It stays fp32 (0.3 points,
