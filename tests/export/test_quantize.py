@@ -78,6 +78,14 @@ def test_int8_kept_with_recall_report(
     assert choice["recommended"] == report.recommended
     assert meta.extra["point_sums"]["file"] == "model.int8.sums.onnx"
     assert int8.point_chunked
+    # Each quantised Conv absorbs its Relu: one Quantize per layer input, no requantise pass
+    # (Dequantize + Quantize) between a Conv-output and a Relu-output range.
+    import onnx
+
+    for name in ("model.int8.onnx", "model.int8.sums.onnx"):
+        ops = [node.op_type for node in onnx.load(str(tmp_path / name)).graph.node]
+        assert ops.count("Relu") <= 1, name  # only the fp32 first layer's
+        assert ops.count("QuantizeLinear") <= ops.count("Conv"), name
 
 
 def test_int8_refused_when_recall_drops(
