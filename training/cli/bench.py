@@ -138,7 +138,9 @@ def runtime(
 ) -> None:
     """Parameters and time per batch of every model, side by side (the paper's runtime table).
 
-    Needs the train extra (torch). OverlapTransformer runs on the authors' BEV input.
+    Needs the train extra (torch). OverlapTransformer runs on the authors' BEV input. PNPGAP
+    is also exported and timed through onnxruntime as fp32 one-shot, fp32 point-chunked, int8
+    QDQ and fp16 (bf16 is stated unsupported), beside the FLOP limit measured on this CPU.
 
     Examples:
 
