@@ -25,13 +25,14 @@ import numpy.typing as npt
 from .errors import DatasetError, IndexMismatchError, PnpgapError, ScanFormatError
 from .index import IndexSpec, PlaceDatabase, manifest_path_for
 from .io.sources import ScanItem, count_scans, expand_sources, iter_scans
+from .locking import DEFAULT_SAVE_LOCK_TIMEOUT_S
 from .poses import Poses, quaternions_of, read_poses
 from .preprocess import preprocess_scan
 from .progress import track
 from .recognizer import PlaceRecognizer
 from .verify.store import PlaceSignature, VerificationSpec
 
-__all__ = ["BuildSummary", "build_database"]
+__all__ = ["BuildSummary", "build_database", "writer_session"]
 
 logger = logging.getLogger(__name__)
 
@@ -173,7 +174,7 @@ def build_database(
 
     config = recognizer.model.preprocess
     items = iter_scans(paths, format=format, topic=topic)
-    with _sigterm_as_interrupt() as stop:
+    with _sigterm_as_interrupt() as stop, writer_session(database, db_path):
         try:
             number = -1  # the item's position among count_scans' scans (pose file line)
             for item in track(
@@ -217,8 +218,8 @@ def build_database(
                 if unsaved:
                     recognizer.save(db_path)
                     unsaved = 0
-    if not manifest_path_for(db_path).exists():
-        recognizer.save(db_path)
+        if not manifest_path_for(db_path).exists():
+            recognizer.save(db_path)
     summary = BuildSummary(
         manifest_path=manifest_path_for(db_path),
         total=total,
@@ -230,6 +231,25 @@ def build_database(
     )
     logger.info("indexed %d new scans into %s (%d places)", added, db_path, summary.count)
     return summary
+
+
+@contextmanager
+def writer_session(database: PlaceDatabase, db_path: Path) -> Iterator[None]:
+    """Hold an existing map's writer lock for a whole job, so a second job writing it fails
+    before it describes anything (naming the running one) instead of at its first save.
+
+    Waits up to ``DEFAULT_SAVE_LOCK_TIMEOUT_S`` for a writer that is only saving. A map that
+    does not exist yet is not locked before its first save (bad input then leaves no folder
+    behind); that save still takes the lock and refuses to replace another job's new map.
+    """
+    if database.holds_writer_lock or not manifest_path_for(db_path).exists():
+        yield
+        return
+    database.acquire_writer_lock(db_path, timeout_s=DEFAULT_SAVE_LOCK_TIMEOUT_S)
+    try:
+        yield
+    finally:
+        database.release_writer_lock()
 
 
 def _known(item: ScanItem, database: PlaceDatabase, pending_ids: list[str]) -> bool:

@@ -14,7 +14,9 @@ Which measurement ``T`` comes from is stated per closure in ``pose_source``:
 
 Vertex ids in the g2o file are database rows, so closures to places of an earlier map use the
 same ids as that map's rows; such places get their ``VERTEX_SE3:QUAT`` from the pose the map
-stores (position and orientation) when it has one. Frames as in
+stores (position and orientation). A closure to a place stored without orientation, or from a
+scan without a pose, has no edge in the g2o file (it stays in ``closures.json``): the file
+defines every vertex its edges use. Frames as in
 :func:`pnpgap_infer.se3.compose_loop_closure`.
 """
 
@@ -22,7 +24,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 from itertools import pairwise
 from pathlib import Path
@@ -41,7 +43,9 @@ __all__ = [
     "INFORMATION",
     "Closure",
     "ClosureEvaluation",
+    "G2oGraph",
     "evaluate_closures",
+    "g2o_graph",
     "g2o_text",
     "relative_pose_of",
     "tum_text",
@@ -146,6 +150,7 @@ def write_closures_json(
     path: str | Path,
     closures: Sequence[Closure],
     place_poses: dict[int, npt.NDArray[np.float64]] | None = None,
+    not_in_g2o: Collection[int] = (),
     **facts: Any,
 ) -> Path:
     """Write ``{"closures": [...], **facts}`` atomically; returns the path.
@@ -156,6 +161,7 @@ def write_closures_json(
         place_poses: database row -> (4, 4) map pose of places whose full pose is known; a
             closure to one also gets ``place_pose`` and the ``implied_query_pose``
             (``place_pose @ relative_pose``), else both are ``None``.
+        not_in_g2o: query rows of closures that the g2o file leaves out (``in_g2o``: false).
         facts: other top-level keys.
     """
     path = Path(path)
@@ -167,6 +173,7 @@ def write_closures_json(
         edge = None if place is None else compose_loop_closure(place, closure.relative_pose)
         entry["place_pose"] = None if edge is None else edge.place_pose.tolist()
         entry["implied_query_pose"] = None if edge is None else edge.implied_query_pose.tolist()
+        entry["in_g2o"] = closure.query_row not in not_in_g2o
         entries.append(entry)
     payload = {**facts, "closures": entries}
     write_text_atomic(path, json.dumps(payload, indent=2, allow_nan=False) + "\n")
@@ -186,18 +193,39 @@ def _information(source: str) -> str:
     return " ".join(f"{v:g}" for v in values)
 
 
-def g2o_text(
+@dataclass(frozen=True)
+class G2oGraph:
+    """A g2o file's text and the closures it leaves out.
+
+    Attributes:
+        text: ``VERTEX_SE3:QUAT`` and ``EDGE_SE3:QUAT`` lines.
+        left_out: closures with no edge because one of their rows has no vertex (a place of
+            an earlier map stored without orientation, or a scan without a pose): an edge to
+            an undefined vertex makes g2o drop it with a warning and GTSAM fail for a missing
+            initial value, and an identity guess would pull the graph to a wrong pose.
+        vertices: the rows that have a ``VERTEX_SE3:QUAT``.
+    """
+
+    text: str
+    left_out: tuple[Closure, ...]
+    vertices: frozenset[int]
+
+
+def g2o_graph(
     closures: Sequence[Closure],
     poses: dict[int, npt.NDArray[np.float64]] | None = None,
     map_poses: dict[int, npt.NDArray[np.float64]] | None = None,
-) -> str:
+) -> G2oGraph:
     """A g2o file: ``VERTEX_SE3:QUAT`` and odometry edges for the known poses, then closures.
+
+    Every edge joins two vertices that the file defines; a closure whose place or query has
+    no known pose is left out (``G2oGraph.left_out``).
 
     Args:
         closures: the accepted closures (``EDGE_SE3:QUAT place_row query_row T``).
         poses: database row -> (4, 4) world pose of the scans with a known pose; consecutive
             rows get an odometry edge, so the file is a whole pose graph.
-        map_poses: database row -> (4, 4) stored pose of places from an earlier map (a
+        map_poses: database row -> (4, 4) stored full pose of places from an earlier map (a
             vertex each, no odometry edge: the two runs were not driven as one); rows in
             ``poses`` take those.
     """
@@ -216,12 +244,27 @@ def g2o_text(
         if b == a + 1:
             step = np.linalg.inv(table[a]) @ table[b]
             lines.append(f"EDGE_SE3:QUAT {a} {b} {_se3_fields(step)} {_information('odometry')}")
+    left_out: list[Closure] = []
     for closure in closures:
+        if closure.place_row not in vertices or closure.query_row not in vertices:
+            left_out.append(closure)
+            continue
         lines.append(
             f"EDGE_SE3:QUAT {closure.place_row} {closure.query_row} "
             f"{_se3_fields(closure.relative_pose)} {_information(closure.pose_source)}"
         )
-    return "\n".join(lines) + ("\n" if lines else "")
+    return G2oGraph(
+        "\n".join(lines) + ("\n" if lines else ""), tuple(left_out), frozenset(vertices)
+    )
+
+
+def g2o_text(
+    closures: Sequence[Closure],
+    poses: dict[int, npt.NDArray[np.float64]] | None = None,
+    map_poses: dict[int, npt.NDArray[np.float64]] | None = None,
+) -> str:
+    """The text of :func:`g2o_graph` (closures without both vertices are left out)."""
+    return g2o_graph(closures, poses, map_poses).text
 
 
 def write_closures_g2o(
@@ -230,9 +273,10 @@ def write_closures_g2o(
     poses: dict[int, npt.NDArray[np.float64]] | None = None,
     map_poses: dict[int, npt.NDArray[np.float64]] | None = None,
 ) -> Path:
-    """Write :func:`g2o_text` atomically; returns the path."""
+    """Write :func:`g2o_graph` atomically; returns the path (see :func:`g2o_graph` for what
+    it leaves out)."""
     path = Path(path)
-    write_text_atomic(path, g2o_text(closures, poses, map_poses))
+    write_text_atomic(path, g2o_graph(closures, poses, map_poses).text)
     return path
 
 

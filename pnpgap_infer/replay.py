@@ -30,12 +30,14 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from .atomic import atomic_path
+from .atomic import atomic_path, write_text_atomic
+from .build import writer_session
 from .closures import (
     Closure,
     ClosureEvaluation,
+    G2oGraph,
     evaluate_closures,
-    write_closures_g2o,
+    g2o_graph,
     write_closures_json,
     write_tum,
 )
@@ -73,6 +75,8 @@ class ReplaySummary:
         files: output name -> path (``closures.json``, ``closures.g2o``...).
         evaluation: precision/recall against ground truth (``evaluate``), else ``None``.
         notes: one line each for outputs that were left out, and why.
+        g2o_left_out: closures with no edge in ``closures.g2o`` because their place or query
+            has no known pose (no vertex to join); ``closures.json`` still lists them.
     """
 
     recording: Path
@@ -86,6 +90,7 @@ class ReplaySummary:
     files: dict[str, Path] = field(default_factory=dict)
     evaluation: ClosureEvaluation | None = None
     notes: list[str] = field(default_factory=list)
+    g2o_left_out: int = 0
 
     @property
     def rate_hz(self) -> float:
@@ -276,48 +281,51 @@ def replay(
     detector = ClosureDetector(recognizer, LoopClosureGate(chosen), exclude_recent=exclude_recent)
     truth_rows: dict[int, npt.NDArray[np.float64]] = {}
     revisits = skipped = 0
-    started = time.perf_counter()
-    number = -1
-    try:
-        for item in track(items, description="replaying", total=total, show_progress=show_progress):
-            number += item.span
-            pose = trajectory.pose(number, item) if trajectory is not None else None
-            true_position = truth.pose(number, item)[:3, 3] if evaluate and truth else None
-            try:
-                points = item.load()
-                row_before = len(recognizer)
-                closure = detector.process(
-                    points,
-                    scan_id=_unique_id(recognizer, item.scan_id),
-                    stamp_s=item.timestamp,
-                    pose=pose,
-                )
-            except ScanFormatError as err:
-                if not skip_bad:
-                    raise
-                logger.warning("skipping %s: %s", item.scan_id, err)
-                skipped += 1
-                continue
-            if true_position is not None:
-                revisits += _has_revisit(
-                    truth_rows, row_before - exclude_recent, true_position, revisit_m
-                )
-                truth_rows[row_before] = true_position
-            if closure is not None and on_closure is not None:
-                on_closure(closure)
-    except KeyboardInterrupt:
-        # Ctrl-C keeps what was done: the map and the closures so far are written first.
+    with writer_session(recognizer.database, db_path):
+        started = time.perf_counter()
+        number = -1
+        try:
+            for item in track(
+                items, description="replaying", total=total, show_progress=show_progress
+            ):
+                number += item.span
+                pose = trajectory.pose(number, item) if trajectory is not None else None
+                true_position = truth.pose(number, item)[:3, 3] if evaluate and truth else None
+                try:
+                    points = item.load()
+                    row_before = len(recognizer)
+                    closure = detector.process(
+                        points,
+                        scan_id=_unique_id(recognizer, item.scan_id),
+                        stamp_s=item.timestamp,
+                        pose=pose,
+                    )
+                except ScanFormatError as err:
+                    if not skip_bad:
+                        raise
+                    logger.warning("skipping %s: %s", item.scan_id, err)
+                    skipped += 1
+                    continue
+                if true_position is not None:
+                    revisits += _has_revisit(
+                        truth_rows, row_before - exclude_recent, true_position, revisit_m
+                    )
+                    truth_rows[row_before] = true_position
+                if closure is not None and on_closure is not None:
+                    on_closure(closure)
+        except KeyboardInterrupt:
+            # Ctrl-C keeps what was done: the map and the closures so far are written first.
+            manifest = recognizer.save(db_path)
+            _write_outputs(out, recording, manifest, detector, None, plot=False)
+            logger.warning("interrupted: %d scans saved to %s", len(recognizer), manifest)
+            raise
+        seconds = time.perf_counter() - started
         manifest = recognizer.save(db_path)
-        _write_outputs(out, recording, manifest, detector, None, plot=False)
-        logger.warning("interrupted: %d scans saved to %s", len(recognizer), manifest)
-        raise
-    seconds = time.perf_counter() - started
-    manifest = recognizer.save(db_path)
     latencies = detector.latencies_ms
     evaluation = (
         evaluate_closures(detector.closures, truth_rows, revisits, revisit_m) if evaluate else None
     )
-    files, notes = _write_outputs(out, recording, manifest, detector, evaluation, plot)
+    files, notes, left_out = _write_outputs(out, recording, manifest, detector, evaluation, plot)
     return ReplaySummary(
         recording=recording,
         database=manifest,
@@ -330,6 +338,7 @@ def replay(
         files=files,
         evaluation=evaluation,
         notes=notes,
+        g2o_left_out=left_out,
     )
 
 
@@ -364,11 +373,12 @@ def _write_outputs(
     detector: ClosureDetector,
     evaluation: ClosureEvaluation | None,
     plot: bool,
-) -> tuple[dict[str, Path], list[str]]:
+) -> tuple[dict[str, Path], list[str], int]:
+    """Write the outputs; returns the files, the notes and how many closures g2o left out."""
     files: dict[str, Path] = {}
     notes: list[str] = []
     closures = detector.closures
-    facts = {
+    facts: dict[str, object] = {
         "recording": str(recording),
         "database": str(manifest),
         "scans": len(detector.latencies_ms),
@@ -377,10 +387,19 @@ def _write_outputs(
     }
     stored = _stored_place_poses(detector)
     full = {**stored, **detector.poses}
-    files["closures.json"] = write_closures_json(out / "closures.json", closures, full, **facts)
-    files["closures.g2o"] = write_closures_g2o(
-        out / "closures.g2o", closures, detector.poses, stored
+    graph = g2o_graph(closures, detector.poses, stored)
+    facts["g2o_left_out"] = len(graph.left_out)
+    files["closures.json"] = write_closures_json(
+        out / "closures.json",
+        closures,
+        full,
+        not_in_g2o={closure.query_row for closure in graph.left_out},
+        **facts,
     )
+    files["closures.g2o"] = out / "closures.g2o"
+    write_text_atomic(files["closures.g2o"], graph.text)
+    if graph.left_out:
+        notes.append(_left_out_note(graph, len(closures)))
     if detector.poses:
         rows = sorted(detector.poses)
         stamps = [detector.stamps_s.get(row, float(row)) for row in rows]
@@ -396,7 +415,26 @@ def _write_outputs(
             files["closures.png"] = _plot(out / "closures.png", detector)
         except ImportError:
             notes.append("closures.png skipped: matplotlib missing (pip install 'pnpgap[plot]')")
-    return files, notes
+    return files, notes, len(graph.left_out)
+
+
+def _left_out_note(graph: G2oGraph, total: int) -> str:
+    """One line: how many closures g2o lacks and which rows have no pose."""
+    missing = sorted(
+        {
+            row
+            for closure in graph.left_out
+            for row in (closure.place_row, closure.query_row)
+            if row not in graph.vertices
+        }
+    )
+    shown = ", ".join(str(row) for row in missing[:5]) + (", ..." if len(missing) > 5 else "")
+    return (
+        f"closures.g2o: {len(graph.left_out)} of {total} closures left out, their "
+        f"rows {shown} have no known pose (a place of an earlier map stored without "
+        "orientation, or no --poses/--odom-topic) and so no vertex; closures.json lists them "
+        "(in_g2o: false)"
+    )
 
 
 def _stored_place_poses(detector: ClosureDetector) -> dict[int, npt.NDArray[np.float64]]:

@@ -132,6 +132,7 @@ def replay(
         "scans": summary.scans,
         "skipped": summary.skipped,
         "closures": len(summary.closures),
+        "g2o_left_out": summary.g2o_left_out,
         "seconds": round(summary.seconds, 3),
         "rate_hz": round(summary.rate_hz, 2),
         "latency_ms_mean": round(summary.latency_ms_mean, 2),
@@ -147,7 +148,10 @@ def replay(
     table.add_column("key", style="bold")
     table.add_column("value")
     table.add_row("scans", f"{summary.scans} ({summary.skipped} skipped)")
-    table.add_row("closures accepted", str(len(summary.closures)))
+    accepted = str(len(summary.closures))
+    if summary.g2o_left_out:
+        accepted += f" ({summary.g2o_left_out} without a g2o edge, see the note)"
+    table.add_row("closures accepted", accepted)
     table.add_row("rate", f"{summary.rate_hz:.1f} scans/s")
     table.add_row(
         "latency", f"{summary.latency_ms_mean:.1f} ms mean, {summary.latency_ms_p95:.1f} ms p95"

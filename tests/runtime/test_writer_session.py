@@ -1,0 +1,93 @@
+"""index build and replay hold the map's writer lock for the whole job."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pnpgap_infer import build as build_module
+from pnpgap_infer.build import build_database
+from pnpgap_infer.errors import ConcurrentWriteError
+from pnpgap_infer.index import PlaceDatabase, manifest_path_for
+from pnpgap_infer.locking import DatabaseLock
+from pnpgap_infer.replay import replay
+
+pytest.importorskip("onnx")
+
+
+@pytest.fixture
+def model(tmp_path: Path, make_tiny_onnx: Callable[..., Path]) -> Path:
+    return make_tiny_onnx(path=tmp_path / "model" / "model.onnx")
+
+
+@pytest.fixture
+def folder(tmp_path: Path) -> Path:
+    root = tmp_path / "scans"
+    root.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        (rng.standard_normal((600, 4)) * 5.0).astype("<f4").tofile(root / f"{i:06d}.bin")
+    return root
+
+
+def test_a_second_build_fails_before_describing_and_names_the_writer(
+    tmp_path: Path, model: Path, folder: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    db = tmp_path / "map" / "index.faiss"
+    build_database([folder], db, model=model)
+    monkeypatch.setattr(build_module, "DEFAULT_SAVE_LOCK_TIMEOUT_S", 0.2)
+    other = DatabaseLock(manifest_path_for(db))
+    other.acquire()  # another writer's job is running
+    described: list[int] = []
+    monkeypatch.setattr(build_module, "preprocess_scan", lambda *a, **k: described.append(1))
+    started = time.monotonic()
+    with pytest.raises(ConcurrentWriteError, match=r"process \d+|pid|is writing"):
+        build_database([tmp_path / "scans"], db, model=model, append=True)
+    with pytest.raises(ConcurrentWriteError, match="is writing"):
+        replay(folder, db.parent, model=model, append=True, plot=False)
+    assert time.monotonic() - started < 5 and not described
+    other.release()
+
+
+def test_the_lock_is_held_during_a_build_and_released_after_it(
+    tmp_path: Path, model: Path, folder: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    db = tmp_path / "map" / "index.faiss"
+    first = tmp_path / "first"
+    first.mkdir()
+    (folder / "000000.bin").rename(first / "000000.bin")
+    build_database([first], db, model=model)
+    seen: list[bool] = []
+    real = build_module.preprocess_scan
+
+    def probe(*args: object, **kwargs: object) -> object:
+        probe_lock = DatabaseLock(manifest_path_for(db))
+        try:
+            probe_lock.acquire()
+            seen.append(False)
+            probe_lock.release()
+        except ConcurrentWriteError:
+            seen.append(True)
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(build_module, "preprocess_scan", probe)
+    build_database([folder], db, model=model, append=True)
+    assert len(seen) == 3 and all(seen), (
+        "another writer could take the lock in the middle of a build"
+    )
+    for _ in range(2):  # released after success and after a failed job
+        lock = DatabaseLock(manifest_path_for(db))
+        lock.acquire()
+        lock.release()
+        with pytest.raises(FileExistsError):
+            build_database([folder], db, model=model)
+    summary = replay(folder, db.parent, model=model, append=True, plot=False)
+    assert summary.scans == 3
+    lock = DatabaseLock(manifest_path_for(db))
+    lock.acquire()
+    lock.release()
+    assert len(PlaceDatabase.load(db)) == 7
