@@ -541,30 +541,47 @@ def _row(
 
 
 def _targets(rows: list[dict[str, Any]], flop_limit: dict[str, Any] | None) -> dict[str, Any]:
-    """The speed targets (module constants) for the onnxruntime rows of this run."""
-    torch_ms = rows[0]["time"]["median_ms"]
+    """The speed targets (module constants) for the onnxruntime rows of this run.
+
+    Judged on medians, and again on the fastest of the timed rounds (``best_of``): on a CPU
+    shared with other jobs the fastest round is the one least disturbed by them.
+    """
     ort = [r for r in rows if r["backend"].startswith("onnxruntime") and r.get("precision")]
-    fp32 = [r for r in ort if r["precision"] == "fp32"]
-    if not fp32 or flop_limit is None:
+    limit_rows = [r for r in rows if r.get("precision") == "limit"]
+    if flop_limit is None or not limit_rows:
         return {}
-    best = min(fp32, key=lambda r: r["time"]["median_ms"])
-    best_ms = best["time"]["median_ms"]
+    targets = _targets_on(rows[0], ort, limit_rows[0], "median_ms")
+    if targets:
+        targets["best_of"] = _targets_on(rows[0], ort, limit_rows[0], "min_ms")
+    return targets
+
+
+def _targets_on(
+    torch_row: dict[str, Any], ort: list[dict[str, Any]], limit_row: dict[str, Any], stat: str
+) -> dict[str, Any]:
+    fp32 = [r for r in ort if r["precision"] == "fp32"]
+    if not fp32:
+        return {}
+    best = min(fp32, key=lambda r: r["time"][stat])
+    best_ms = best["time"][stat]
+    limit_ms = limit_row["time"][stat]
     targets: dict[str, Any] = {
+        "statistic": stat,
         "best_fp32_backend": best["backend"],
-        "best_fp32_median_ms": best_ms,
-        "flop_limit_ms": flop_limit["limit_ms"],
-        "fp32_over_limit": best_ms / flop_limit["limit_ms"],
+        "best_fp32_ms": best_ms,
+        "flop_limit_ms": limit_ms,
+        "fp32_over_limit": best_ms / limit_ms,
         "max_fp32_over_limit": TARGET_FP32_OVER_LIMIT,
-        "meets_fp32": best_ms <= TARGET_FP32_OVER_LIMIT * flop_limit["limit_ms"],
-        "fp32_speedup_vs_torch_eager": torch_ms / best_ms,
+        "meets_fp32": best_ms <= TARGET_FP32_OVER_LIMIT * limit_ms,
+        "fp32_speedup_vs_torch_eager": torch_row["time"][stat] / best_ms,
     }
     reduced = [r for r in ort if r["precision"] not in ("fp32", "limit")]
     if reduced:
-        fastest = min(reduced, key=lambda r: r["time"]["median_ms"])
-        speedup = best_ms / fastest["time"]["median_ms"]
+        fastest = min(reduced, key=lambda r: r["time"][stat])
+        speedup = best_ms / fastest["time"][stat]
         targets.update(
             best_reduced_backend=fastest["backend"],
-            best_reduced_median_ms=fastest["time"]["median_ms"],
+            best_reduced_ms=fastest["time"][stat],
             reduced_speedup_vs_fp32=speedup,
             min_reduced_speedup=TARGET_REDUCED_SPEEDUP,
             meets_reduced=speedup >= TARGET_REDUCED_SPEEDUP,
@@ -573,19 +590,25 @@ def _targets(rows: list[dict[str, Any]], flop_limit: dict[str, Any] | None) -> d
 
 
 def _targets_text(targets: dict[str, Any], notes: list[str]) -> str:
-    text = (
-        f" Targets: best fp32 within {targets['max_fp32_over_limit']:.1f}x of the FLOP limit: "
-        f"{'met' if targets['meets_fp32'] else 'NOT met'} ({targets['best_fp32_median_ms']:.1f} "
-        f"ms = {targets['fp32_over_limit']:.2f}x of {targets['flop_limit_ms']:.1f} ms, "
-        f"{targets['fp32_speedup_vs_torch_eager']:.1f}x torch eager)"
-    )
-    if "reduced_speedup_vs_fp32" in targets:
+    text = " Targets, on medians / on the fastest round:"
+    best_of = targets.get("best_of") or {}
+    for label, t in (("medians", targets), ("fastest round", best_of)):
+        if not t:
+            continue
         text += (
-            f"; reduced precision >= {targets['min_reduced_speedup']:.1f}x fp32: "
-            f"{'met' if targets['meets_reduced'] else 'NOT met'} (best "
-            f"{targets['best_reduced_backend']}: {targets['reduced_speedup_vs_fp32']:.2f}x)"
+            f" [{label}] fp32 within {t['max_fp32_over_limit']:.1f}x of the FLOP limit: "
+            f"{'met' if t['meets_fp32'] else 'NOT met'} ({t['best_fp32_ms']:.1f} ms = "
+            f"{t['fp32_over_limit']:.2f}x of {t['flop_limit_ms']:.1f} ms, "
+            f"{t['fp32_speedup_vs_torch_eager']:.1f}x torch eager)"
         )
-    return text + "." + "".join(f" {note}." for note in notes)
+        if "reduced_speedup_vs_fp32" in t:
+            text += (
+                f"; reduced precision >= {t['min_reduced_speedup']:.1f}x fp32: "
+                f"{'met' if t['meets_reduced'] else 'NOT met'} ({t['best_reduced_backend']}: "
+                f"{t['reduced_speedup_vs_fp32']:.2f}x)"
+            )
+        text += "."
+    return text + "".join(f" {note}." for note in notes)
 
 
 def runtime_tables(result: dict[str, Any]) -> list[Table]:
