@@ -290,7 +290,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--data", type=Path, required=True, help="root with train/ and val/")
     parser.add_argument("--out", type=Path, required=True, help="the study's run folders")
     parser.add_argument("--worker", default="0/1", help="i/n: run every n-th variant from i")
-    parser.add_argument("--only", nargs="*", default=None, help="variant names to run")
+    parser.add_argument("--only", nargs="*", default=None, help="variant names to run, in order")
     parser.add_argument("--report", action="store_true", help="only print/write the table")
     args = parser.parse_args(argv)
     console = Console()
@@ -298,7 +298,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         index, count = (int(part) for part in args.worker.split("/"))
         chosen = [v for i, v in enumerate(VARIANTS) if i % count == index]
         if args.only:
-            chosen = [v for v in VARIANTS if v.name in args.only]
+            by_name = {v.name: v for v in VARIANTS}
+            chosen = [by_name[name] for name in args.only]  # in the order given
         for variant in chosen:
             run_variant(variant, args.data, args.out, console)
     rows = summarise(args.out)
