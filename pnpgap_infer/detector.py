@@ -10,8 +10,9 @@
 
 The detector keeps each scan's SE(3) pose of this run (``poses``, database row -> 4x4) for the
 TUM and g2o files; places of a map loaded from disk have the pose the database stores (position
-and orientation), and a place stored with a position only is taken with identity orientation
-when a closure to it is composed.
+and orientation). A position without orientation (an ``x y z`` pose file, a place stored with a
+position only) is never completed with an identity rotation: the closure's translation would
+be in the wrong frame, so such a closure keeps Scan Context's yaw with zero translation.
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ class ClosureDetector:
         recognizer: the model and place database.
         gate: the loop-closure gate (default: the model's measured one).
         closures: every accepted closure so far, in order.
-        poses: database row -> (4, 4) world pose of the scans processed with a pose.
+        poses: database row -> (4, 4) world pose of the scans processed with a full pose.
+        positions: database row -> (3,) world position of the scans processed with any pose.
         stamps_s: database row -> time in seconds of the scans processed with one.
         latencies_ms: per processed scan, the time of query + gate + add.
     """
@@ -61,6 +63,7 @@ class ClosureDetector:
         self.exclude_recent = exclude_recent
         self.closures: list[Closure] = []
         self.poses: dict[int, npt.NDArray[np.float64]] = {}
+        self.positions: dict[int, npt.NDArray[np.float64]] = {}
         self.stamps_s: dict[int, float] = {}
         self.latencies_ms: list[float] = []
 
@@ -71,6 +74,7 @@ class ClosureDetector:
         scan_id: str | None = None,
         stamp_s: float | None = None,
         pose: npt.ArrayLike | None = None,
+        orientation_known: bool = True,
     ) -> Closure | None:
         """Query one raw scan, gate the answer, add the scan; returns the accepted closure.
 
@@ -79,6 +83,8 @@ class ClosureDetector:
             scan_id: the scan's id (default its database row).
             stamp_s: the scan's time in seconds.
             pose: the sensor's (4, 4) world pose, or ``None`` when unknown.
+            orientation_known: False when only the pose's position is measured (its rotation
+                is a placeholder): the map then stores the position alone.
 
         Raises:
             ScanFormatError, EmptyScanError: a bad scan (nothing is added).
@@ -91,16 +97,18 @@ class ClosureDetector:
             points, k=1, exclude_recent=self.exclude_recent, source=source
         )
         accepted = self.gate.update(matches, pose=matrix)
-        row = self.recognizer.add(points, pose=matrix, timestamp=stamp_s, scan_id=scan_id)
+        full = matrix if orientation_known else None
+        stored = matrix[:3, 3] if matrix is not None and full is None else matrix
+        row = self.recognizer.add(points, pose=stored, timestamp=stamp_s, scan_id=scan_id)
         if matrix is not None:
-            self.poses[row] = matrix
+            self.positions[row] = matrix[:3, 3].copy()
+        if full is not None:
+            self.poses[row] = full
         if stamp_s is not None:
             self.stamps_s[row] = float(stamp_s)
         closure = None
         if accepted is not None:
-            transform, pose_source = relative_pose_of(
-                accepted, matrix, self.place_pose(accepted.row)
-            )
+            transform, pose_source = relative_pose_of(accepted, full, self.place_pose(accepted.row))
             closure = Closure(
                 query_row=row,
                 query_id=scan_id or str(row),
@@ -121,21 +129,25 @@ class ClosureDetector:
         return closure
 
     def place_pose(self, row: int) -> npt.NDArray[np.float64] | None:
-        """(4, 4) world pose of a place: this run's pose, else the stored full pose, else its
-        stored position with identity orientation."""
+        """(4, 4) world pose of a place: this run's full pose, else the stored full pose, else
+        ``None`` (a position alone does not say which way the sensor faced)."""
         known = self.poses.get(row)
         if known is not None:
             return known
+        if row in self.positions:
+            return None
         # match_at, not place_pose: every place backend (FAISS map, fleet store) has it.
-        match = self.recognizer.database.match_at(row, 1.0)
-        if match.place_pose is not None:
-            return match.place_pose
-        stored = match.pose
+        return self.recognizer.database.match_at(row, 1.0).place_pose
+
+    def place_position(self, row: int) -> npt.NDArray[np.float64] | None:
+        """(3,) world position of a place (this run's, else the stored one), or ``None``."""
+        known = self.positions.get(row)
+        if known is not None:
+            return known
+        stored = self.recognizer.database.match_at(row, 1.0).pose
         if stored is None or not np.isfinite(stored).all():
             return None
-        matrix = np.eye(4)
-        matrix[:3, 3] = stored
-        return matrix
+        return np.asarray(stored, dtype=np.float64)
 
     def save(self, path: str | Path) -> Path:
         """Save the place database (``map/index.faiss``); returns the manifest path."""
@@ -146,6 +158,7 @@ class ClosureDetector:
         self.recognizer.load(path)
         self.gate.reset()
         self.poses.clear()
+        self.positions.clear()
         self.stamps_s.clear()
 
 

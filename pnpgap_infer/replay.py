@@ -15,7 +15,9 @@ Poses come from a pose file (``x y z`` or KITTI 3x4 lines, one per scan, or a TU
 interpolated at the scan stamps) or from a bag's odometry (or ``/tf``) topic, interpolated
 likewise. The map stores them as full SE(3) (position and orientation), so a replay appended
 to a map composes closures to its earlier places with their stored orientation, and the g2o
-file gives those places a vertex from their stored pose.
+file gives those places a vertex from their stored pose. An ``x y z`` file has no
+orientation: the map stores positions only, closures keep Scan Context's yaw with zero
+translation, and the g2o file has no vertex for those scans (nor an edge to them).
 """
 
 from __future__ import annotations
@@ -139,6 +141,8 @@ class _Trajectory:
                 "one line per scan, in order (or a TUM trajectory with timestamps)"
             )
         self.poses, self.source, self.matrices = poses, source, poses.matrices()
+        # "x y z" files measure no rotation: matrices() fills in identity, which is no pose.
+        self.orientation_known = poses.rotations is not None
 
     def pose(self, number: int, item: ScanItem) -> npt.NDArray[np.float64]:
         if self.poses.timestamps is not None and item.timestamp is not None:
@@ -299,6 +303,7 @@ def replay(
                         scan_id=_unique_id(recognizer, item.scan_id),
                         stamp_s=item.timestamp,
                         pose=pose,
+                        orientation_known=trajectory is None or trajectory.orientation_known,
                     )
                 except ScanFormatError as err:
                     if not skip_bad:
@@ -408,9 +413,14 @@ def _write_outputs(
         )
         if not any(row in detector.stamps_s for row in rows):
             notes.append("trajectory.tum: the scans have no stamps; times are database rows")
+    elif detector.positions:
+        notes.append(
+            "trajectory.tum skipped and closures.g2o has no vertices: the 'x y z' poses have "
+            "no orientation (KITTI or TUM poses, or --odom-topic, give full poses)"
+        )
     else:
         notes.append("trajectory.tum and closures.png skipped: no poses (--poses/--odom-topic)")
-    if plot and detector.poses:
+    if plot and detector.positions:
         try:
             files["closures.png"] = _plot(out / "closures.png", detector)
         except ImportError:
@@ -454,19 +464,19 @@ def _plot(path: Path, detector: ClosureDetector) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = sorted(detector.poses)
-    xy = np.stack([detector.poses[row][:2, 3] for row in rows])
+    rows = sorted(detector.positions)
+    xy = np.stack([detector.positions[row][:2] for row in rows])
     figure, axes = plt.subplots(figsize=(6, 6))
     try:
         axes.plot(xy[:, 0], xy[:, 1], "-", color="0.4", linewidth=1, label="trajectory")
         for index, closure in enumerate(detector.closures):
-            place = detector.place_pose(closure.place_row)
-            query = detector.poses.get(closure.query_row)
+            place = detector.place_position(closure.place_row)
+            query = detector.positions.get(closure.query_row)
             if place is None or query is None:
                 continue
             axes.plot(
-                [query[0, 3], place[0, 3]],
-                [query[1, 3], place[1, 3]],
+                [query[0], place[0]],
+                [query[1], place[1]],
                 "-o",
                 color="tab:red",
                 linewidth=1.5,

@@ -183,8 +183,8 @@ class RosClosureCore:
         quat = quaternions_of(transform[np.newaxis, :3, :3])[0]
         variance = [1.0 / v for v in INFORMATION[closure.pose_source]]
         covariance = tuple(variance[i] if i == j else 0.0 for i in range(6) for j in range(6))
-        query = self.detector.poses.get(closure.query_row)
-        place = self.detector.place_pose(closure.place_row)
+        query = self.detector.positions.get(closure.query_row)
+        place = self.detector.place_position(closure.place_row)
         return ClosureOutput(
             closure=closure,
             stamp_s=stamp_s,
@@ -192,8 +192,8 @@ class RosClosureCore:
             position=_triple(transform[:3, 3]),
             orientation_xyzw=(float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])),
             covariance=covariance,
-            query_position=None if query is None else _triple(query[:3, 3]),
-            place_position=None if place is None else _triple(place[:3, 3]),
+            query_position=None if query is None else _triple(query),
+            place_position=None if place is None else _triple(place),
         )
 
     def save(self, path: str | Path) -> Path:

@@ -12,6 +12,7 @@ import pytest
 
 from pnpgap_infer import PlaceRecognizer
 from pnpgap_infer.closures import Closure, g2o_graph
+from pnpgap_infer.index import PlaceDatabase
 from pnpgap_infer.replay import replay
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -58,6 +59,9 @@ def test_appended_replay_to_a_map_stored_with_positions_only(tmp_path: Path, mod
     )  # fmt: skip
     earlier = [c for c in summary.closures if c.place_row < len(first)]
     assert earlier, "the second drive must close loops to the earlier map"
+    for closure in earlier:  # no identity rotation stands in for the unknown orientation
+        assert closure.pose_source == "yaw"
+        np.testing.assert_allclose(closure.relative_pose[:3, 3], 0.0)
     vertices, edges = defined_and_used((tmp_path / "out" / "closures.g2o").read_text())
     assert all(a in vertices and b in vertices for a, b in edges), "an edge to no vertex"
     assert not vertices & set(range(len(first))), "no vertex invented for an unknown orientation"
@@ -85,3 +89,23 @@ def test_replay_without_poses_writes_no_edge_to_an_undefined_vertex(
     assert (tmp_path / "map" / "closures.g2o").read_text() == ""
     assert summary.g2o_left_out == len(summary.closures)
     assert any("closures.g2o" in note for note in summary.notes)
+
+
+def test_xyz_poses_store_positions_only_and_give_no_identity_orientation(
+    tmp_path: Path, model: Path
+) -> None:
+    scans, poses = drive(0.0)
+    folder = write_drive(tmp_path / "s", scans, poses)
+    (tmp_path / "s.xyz").write_text("".join(f"{p[0, 3]} {p[1, 3]} {p[2, 3]}\n" for p in poses))
+    summary = replay(
+        folder, tmp_path / "map", model=model, poses=tmp_path / "s.xyz", exclude_recent=4,
+        out_dir=tmp_path / "out", plot=False,
+    )  # fmt: skip
+    stored = PlaceDatabase.load(tmp_path / "map" / "index.faiss")
+    for row in range(len(poses)):
+        assert stored.place_pose(row) is None, "an x y z line says nothing about orientation"
+        assert stored.match_at(row, 1.0).pose == pytest.approx(tuple(poses[row][:3, 3]))
+    assert summary.closures and all(c.pose_source == "yaw" for c in summary.closures)
+    assert (tmp_path / "out" / "closures.g2o").read_text() == ""
+    assert not (tmp_path / "out" / "trajectory.tum").exists()
+    assert any("no orientation" in note for note in summary.notes)
