@@ -441,9 +441,9 @@ def _left_out_note(graph: G2oGraph, total: int) -> str:
     shown = ", ".join(str(row) for row in missing[:5]) + (", ..." if len(missing) > 5 else "")
     return (
         f"closures.g2o: {len(graph.left_out)} of {total} closures left out, their "
-        f"rows {shown} have no known pose (a place of an earlier map stored without "
-        "orientation, or no --poses/--odom-topic) and so no vertex; closures.json lists them "
-        "(in_g2o: false)"
+        f"rows {shown} have no full pose (no pose, or a position without orientation: an "
+        "'x y z' pose file or an earlier map's place stored so) and so no vertex; "
+        "closures.json lists them (in_g2o: false)"
     )
 
 
