@@ -9,6 +9,7 @@ instructions (AVX2 without VNNI) int8 is often no faster than fp32.
 
 from __future__ import annotations
 
+import os
 import platform
 import time
 from pathlib import Path
@@ -78,11 +79,5 @@ def measure_precisions(
         "threads": threads if threads is not None else "onnxruntime default",
         "point_chunked": models["fp32"].point_chunked,
         "cpu": cpu_name(),
-        "logical_cores": _cores(),
+        "logical_cores": os.cpu_count(),
     }
-
-
-def _cores() -> int | None:
-    import os
-
-    return os.cpu_count()
