@@ -644,7 +644,7 @@ class PlaceDatabase:
             write_durable(temp, json.dumps(manifest, indent=2).encode() + b"\n")
             manifest_written = True
             os.replace(temp, manifest_path)  # the commit point
-        except BaseException:
+        except BaseException as err:
             if manifest_written and not os.path.lexists(temp):
                 # Committed just before an interrupt (Ctrl-C) arrived: the files are the
                 # database now.
@@ -656,6 +656,15 @@ class PlaceDatabase:
             for leftover in written:
                 with suppress(OSError):
                     os.remove(leftover)
+            if isinstance(err, OSError) and err.filename is None:
+                # A failed write (disk full, file-size limit) names no file on its own.
+                raise OSError(
+                    err.errno,
+                    f"{manifest_path}: the database could not be saved ({err.strerror}); "
+                    "expected room for its next generation (free disk space or raise the "
+                    "file-size limit); this save's files were removed and the database on "
+                    "disk, if any, is as it was",
+                ) from err
             raise
         self._generation = generation
         self.path = manifest_path.with_suffix(".faiss")
