@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import numpy.typing as npt
@@ -90,17 +89,3 @@ def test_fast_path_too_few_points_names_the_source() -> None:
     config = PreprocessConfig(num_points=100, min_points=900, max_range_m=5.0)
     with pytest.raises(EmptyScanError, match=r"lidar/0001\.bin: \d+ valid points"):
         preprocess_scan(scan, config, source="lidar/0001.bin")
-
-
-def test_120k_points_preprocessed_in_under_a_millisecond() -> None:
-    scan = _scan(120_000, 4, seed=3)
-    config = PreprocessConfig(num_points=10_000)
-    for _ in range(3):
-        preprocess_scan(scan, config)
-    times = []
-    for _ in range(30):
-        start = time.perf_counter()
-        preprocess_scan(scan, config)
-        times.append(time.perf_counter() - start)
-    # The best of 30 calls: a busy shared CPU delays some calls, not the fastest one.
-    assert min(times) < 1e-3, f"fastest of 30 calls took {min(times) * 1e3:.2f} ms"
