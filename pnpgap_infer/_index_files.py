@@ -172,10 +172,40 @@ def copy_model_beside(
             source,
         )
         return None
+    sidecar_bytes = source.with_suffix(".json").read_bytes()
     # Model first, sidecar last: a reader only trusts a pair whose sidecar hash matches.
     write_bytes_atomic(target, source.read_bytes())
-    write_bytes_atomic(target_sidecar, source.with_suffix(".json").read_bytes())
+    sidecar_bytes = _copy_point_sums_beside(source, sidecar_bytes, target)
+    write_bytes_atomic(target_sidecar, sidecar_bytes)
     return target.name
+
+
+def _copy_point_sums_beside(source: Path, sidecar_bytes: bytes, target: Path) -> bytes:
+    """Copy the point-sums graph the sidecar names, so the map's model keeps chunked speed.
+
+    The copy keeps the file name the sidecar gives. Returns the sidecar to write beside the
+    map's model: unchanged, or without its point-sums entry when another model's graph holds
+    that name in the map folder (the one-shot graph gives the same descriptors, only slower).
+    """
+    try:
+        sidecar = json.loads(sidecar_bytes)
+        entry = sidecar.get("extra", {}).get("point_sums")
+    except (ValueError, AttributeError):
+        return sidecar_bytes
+    if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
+        return sidecar_bytes
+    name = Path(entry["file"]).name
+    graph, copy = source.with_name(name), target.with_name(name)
+    if not graph.is_file():
+        return sidecar_bytes
+    if not copy.is_file():
+        write_bytes_atomic(copy, graph.read_bytes())
+        return sidecar_bytes
+    if hashlib.sha256(copy.read_bytes()).hexdigest() == entry.get("sha256"):
+        return sidecar_bytes
+    logger.warning("%s: another model's point-sums graph is there; the map runs one-shot", copy)
+    del sidecar["extra"]["point_sums"]
+    return json.dumps(sidecar, indent=2).encode("utf-8")
 
 
 def map_model_path(manifest_path: Path, manifest: dict[str, Any]) -> Path | None:

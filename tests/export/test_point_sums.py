@@ -122,3 +122,35 @@ def test_malformed_entry_names_the_key(exported: Path, tmp_path: Path) -> None:
     (tmp_path / "model.json").write_text(json.dumps(sidecar))
     with pytest.raises(ModelFileError, match=r"extra\.point_sums\.chunk_points"):
         DescriptorModel.from_files(tmp_path / "model.onnx", threads=1)
+
+
+def test_saved_map_carries_the_sums_graph_so_its_model_stays_chunked(
+    exported: Path, tmp_path: Path
+) -> None:
+    from pnpgap_infer.recognizer import PlaceRecognizer
+
+    recognizer = PlaceRecognizer(exported, verification=False)
+    recognizer.add_batch(list(_scans(3, seed=5)), scan_ids=["a", "b", "c"])
+    recognizer.save(tmp_path / "map" / "index.faiss")
+    assert (tmp_path / "map" / "model.sums.onnx").is_file()
+    reopened = PlaceRecognizer(database=tmp_path / "map" / "index.faiss")
+    assert reopened.model.point_chunked
+
+
+def test_map_folder_with_another_models_sums_graph_runs_one_shot(
+    exported: Path, tmp_path: Path
+) -> None:
+    from pnpgap_infer.recognizer import PlaceRecognizer
+
+    folder = tmp_path / "map"
+    folder.mkdir()
+    (folder / "model.sums.onnx").write_bytes(b"another model's graph")
+    recognizer = PlaceRecognizer(exported, verification=False)
+    recognizer.add_batch(list(_scans(2, seed=6)), scan_ids=["a", "b"])
+    recognizer.save(folder / "index.faiss")
+    reopened = PlaceRecognizer(database=folder / "index.faiss")
+    assert not reopened.model.point_chunked
+    reference = DescriptorModel.from_files(exported, threads=1)
+    np.testing.assert_allclose(
+        reopened.model.embed(_scans(1)), reference.embed(_scans(1)), atol=1e-5
+    )
