@@ -137,14 +137,14 @@ class ClosureDetector:
         if row in self.positions:
             return None
         # match_at, not place_pose: every place backend (FAISS map, fleet store) has it.
-        return self.recognizer.database.match_at(row, 1.0).place_pose
+        return self.recognizer.backend.match_at(row, 1.0).place_pose
 
     def place_position(self, row: int) -> npt.NDArray[np.float64] | None:
         """(3,) world position of a place (this run's, else the stored one), or ``None``."""
         known = self.positions.get(row)
         if known is not None:
             return known
-        stored = self.recognizer.database.match_at(row, 1.0).pose
+        stored = self.recognizer.backend.match_at(row, 1.0).pose
         if stored is None or not np.isfinite(stored).all():
             return None
         return np.asarray(stored, dtype=np.float64)

@@ -241,6 +241,26 @@ def test_recognizer_runs_its_loop_on_a_fleet_map(lite_file: Path, tiny_onnx_mode
         _ = recognizer.database
 
 
+def test_closure_detector_reads_stored_poses_from_a_fleet_map(
+    lite_file: Path, tiny_onnx_model: Path
+) -> None:
+    from pnpgap_infer.detector import ClosureDetector
+
+    uri = lite_uri(lite_file, robot="r1")
+    writer = PlaceRecognizer(tiny_onnx_model, database=uri)
+    pose = np.eye(4)
+    pose[:3, 3] = (4.0, 5.0, 0.5)
+    row = writer.add(tree_scan(11), pose=pose, timestamp=1.0)
+    # A second robot's detector finds the first robot's full pose in the shared map.
+    detector = ClosureDetector(
+        PlaceRecognizer(tiny_onnx_model, database=with_params(uri, robot="r2"))
+    )
+    stored = detector.place_pose(row)
+    assert stored is not None
+    np.testing.assert_allclose(stored, pose, atol=1e-12)
+    np.testing.assert_array_equal(detector.place_position(row), [4.0, 5.0, 0.5])
+
+
 def local_map(folder: Path, count: int = 40) -> Path:
     """A local map with ids, full poses, stamps, segments, stage-2 contexts and points."""
     spec = VerificationSpec(stored_points=64)
