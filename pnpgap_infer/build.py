@@ -174,7 +174,10 @@ def build_database(
 
     config = recognizer.model.preprocess
     items = iter_scans(paths, format=format, topic=topic)
-    with _sigterm_as_interrupt() as stop, writer_session(database, db_path):
+    # Huge finite coordinates of a corrupt scan overflow in numpy on the way to the non-finite
+    # descriptor that flush() reports by name: the warnings would only add noise to that line.
+    quiet = np.errstate(over="ignore", invalid="ignore")
+    with _sigterm_as_interrupt() as stop, writer_session(database, db_path), quiet:
         try:
             number = -1  # the item's position among count_scans' scans (pose file line)
             for item in track(

@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -44,7 +45,7 @@ from .closures import (
     write_tum,
 )
 from .detector import DEFAULT_EXCLUDE_RECENT, ClosureDetector
-from .errors import DatasetError, ScanFormatError
+from .errors import DatasetError, ModelContractError, ScanFormatError
 from .gate import GateConfig, LoopClosureGate
 from .index import manifest_path_for
 from .io import is_bag
@@ -298,8 +299,10 @@ def replay(
                 try:
                     points = item.load()
                     row_before = len(recognizer)
-                    closure = detector.process(
+                    closure = _process(
+                        detector,
                         points,
+                        item.scan_id,
                         scan_id=_unique_id(recognizer, item.scan_id),
                         stamp_s=item.timestamp,
                         pose=pose,
@@ -345,6 +348,28 @@ def replay(
         notes=notes,
         g2o_left_out=left_out,
     )
+
+
+def _process(
+    detector: ClosureDetector,
+    points: npt.NDArray[np.float32],
+    source: str,
+    **step: Any,
+) -> Closure | None:
+    """``detector.process`` for one scan of the recording; a corrupt scan whose descriptor is
+    not finite is a :class:`ScanFormatError` naming it (so ``skip_bad`` can skip it)."""
+    # Huge finite coordinates (random bytes read as float32 reach 1e38) overflow on the way:
+    # the warnings say nothing the error below does not.
+    with np.errstate(over="ignore", invalid="ignore"):
+        try:
+            return detector.process(points, **step)
+        except ModelContractError:
+            if np.isfinite(detector.recognizer.describe(points)).all():
+                raise  # the model's fault, not this scan's
+            raise ScanFormatError(
+                f"{source}: the model gave a non-finite descriptor (coordinates too large or "
+                "garbage data?); expected a scan in metres"
+            ) from None
 
 
 def _unique_id(recognizer: PlaceRecognizer, scan_id: str) -> str:
