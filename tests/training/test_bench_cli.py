@@ -42,7 +42,7 @@ def test_bench_runtime_tiny_run_writes_the_table(tmp_path: Path) -> None:
     assert rows[0]["params"] == 89_520 and rows[0]["ratio_to_pnpgap_torch"] == 1.0
     assert {"read", "preprocess", "descriptor", "search"} <= set(data["end_to_end"]["steps"])
     assert data["end_to_end"]["database_size"] == 20
-    assert {"meets_max_ms", "speedup_vs_torch_eager"} <= set(data["targets"])
+    assert {"meets_fp32", "fp32_over_limit", "fp32_speedup_vs_torch_eager"} <= set(data["targets"])
     markdown = out_md.read_text()
     assert "| model [backend] |" in markdown and "PointNetVLAD" in markdown
     assert "Runtime per batch of 2 scans x 256 points" in result.output
