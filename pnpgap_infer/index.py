@@ -66,6 +66,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from ._index_checks import (
+    UNIT_NORM_TOLERANCE,
+    check_descriptors,
+    check_new_ids,
+    check_search_arguments,
+    segment_column,
+)
+from ._index_faiss import add_vectors, faiss_module, new_index, search_index, storage_of
 from ._index_files import (
     DATABASE_KIND,
     FORMAT_VERSION,
@@ -94,8 +102,7 @@ from ._index_metadata import (
 from ._index_restore import restore_generation
 from ._index_spec import INDEX_TYPES, IndexSpec
 from .contract import DESCRIPTOR_DIM, METRIC
-from .errors import ConcurrentWriteError, IndexMismatchError, ModelContractError
-from .hints import needs
+from .errors import ConcurrentWriteError, IndexMismatchError
 from .locking import DEFAULT_SAVE_LOCK_TIMEOUT_S, DatabaseLock
 from .match import Match
 from .verify.score import DEFAULT_CALIBRATION, ScoreCalibration
@@ -105,6 +112,7 @@ __all__ = [
     "DATABASE_KIND",
     "FORMAT_VERSION",
     "INDEX_TYPES",
+    "UNIT_NORM_TOLERANCE",
     "IndexSpec",
     "Match",
     "PlaceDatabase",
@@ -116,19 +124,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _EXTENSIONS = {"faiss": "faiss", "ids": "ids", "metadata": "npz", "signatures": "sig.npz"}
-_SINGLE_THREAD_MAX_PLACES = 200_000
 _LOAD_ATTEMPTS = 20  # a load retries when a commit deleted a file between manifest and open
-UNIT_NORM_TOLERANCE = 1e-3  # fp16 models give norms within ~1e-4; anything further is a bug
-_FAISS_HINT = needs("the place database", "faiss", packages=["faiss-cpu"])
-
-
-def _faiss() -> Any:
-    """faiss, imported on first use so ``import pnpgap_infer`` and ``pnpgap --help`` stay fast."""
-    try:
-        import faiss
-    except ImportError as err:
-        raise ImportError(_FAISS_HINT) from err
-    return faiss
 
 
 def manifest_path_for(path: str | Path) -> Path:
@@ -170,7 +166,7 @@ class PlaceDatabase:
         self._spec = spec or IndexSpec()
         self.model_onnx_sha256 = model_onnx_sha256
         self.model_path = model_path
-        self._index: Any = self._new_index(trained_ivf=False)
+        self._index: Any = new_index(self._spec, descriptor_dim, trained_ivf=False)
         self._ids: list[str] = []
         self._rows: dict[str, int] = {}
         self._columns = MetadataColumns()
@@ -195,12 +191,7 @@ class PlaceDatabase:
     @property
     def storage(self) -> str:
         """The index kind in use now: ``"ivf"`` is ``"flat"`` until it has been trained."""
-        faiss = _faiss()
-        if isinstance(self._index, faiss.IndexHNSW):
-            return "hnsw"
-        if isinstance(self._index, faiss.IndexIVF):
-            return "ivf"
-        return "flat"
+        return storage_of(self._index)
 
     @property
     def verification(self) -> VerificationSpec | None:
@@ -262,13 +253,7 @@ class PlaceDatabase:
         count = len(vectors)
         position_array, orientation_array = pose_columns(poses, count)
         time_array = as_column(timestamps, count, (count,), np.float64, "timestamps", np.nan)
-        if segments is None:
-            segment_array = np.full(count, NO_SEGMENT, dtype=np.int32)
-        else:
-            segment_array = np.asarray(segments).reshape(-1)
-            if segment_array.shape != (count,) or segment_array.dtype.kind not in "iu":
-                raise ValueError(f"segments must be {count} integers, got {segment_array!r}")
-            segment_array = segment_array.astype(np.int32)
+        segment_array = segment_column(segments, count)
         if scan_ids is not None and len(scan_ids) != count:
             raise ValueError(f"got {count} descriptors but {len(scan_ids)} scan ids")
         if signatures is not None:
@@ -284,8 +269,8 @@ class PlaceDatabase:
                 str(start + i) if scan_ids is None or scan_ids[i] is None else str(scan_ids[i])
                 for i in range(count)
             ]
-            self._check_new_ids(ids)
-            self._add_vectors(vectors)
+            check_new_ids(ids, self._rows)
+            self._index = add_vectors(self._index, self._spec, vectors)
             self._columns.append(position_array, orientation_array, time_array, segment_array)
             if self._signatures is not None:
                 self._signatures.append(list(signatures) if signatures else [None] * count)
@@ -300,65 +285,7 @@ class PlaceDatabase:
         Raises:
             ModelContractError: wrong shape/dimension, non-finite values or norm far from 1.
         """
-        array = np.asarray(descriptors)
-        if array.dtype.kind not in "fiu":
-            raise ModelContractError(f"descriptors must be real numbers, got dtype {array.dtype}")
-        if array.ndim == 1:
-            array = array[np.newaxis]
-        if array.ndim != 2 or array.shape[1] != self._dim:
-            raise ModelContractError(
-                f"descriptors must have shape (M, {self._dim}) or ({self._dim},) for this "
-                f"database, got {np.asarray(descriptors).shape}"
-            )
-        vectors = np.ascontiguousarray(array, dtype=np.float32)
-        if not np.isfinite(vectors).all():
-            raise ModelContractError("descriptors contain NaN or inf")
-        norms = np.linalg.norm(vectors, axis=1)
-        bad = np.flatnonzero(np.abs(norms - 1.0) > UNIT_NORM_TOLERANCE)
-        if bad.size:
-            raise ModelContractError(
-                f"descriptors must have unit L2 norm (within {UNIT_NORM_TOLERANCE}); row "
-                f"{int(bad[0])} has norm {float(norms[bad[0]]):.6f}"
-            )
-        return vectors
-
-    def _check_new_ids(self, ids: list[str]) -> None:
-        seen: set[str] = set()
-        for scan_id in ids:
-            if not scan_id or "\n" in scan_id or "\r" in scan_id:
-                raise ValueError(f"scan id {scan_id!r} must be non-empty and on one line")
-            if scan_id in self._rows or scan_id in seen:
-                row = self._rows.get(scan_id)
-                where = f" (row {row})" if row is not None else " (twice in this batch)"
-                raise ValueError(f"scan id {scan_id!r} is already in the database{where}")
-            seen.add(scan_id)
-
-    def _new_index(self, *, trained_ivf: bool) -> Any:
-        faiss = _faiss()
-        spec = self._spec
-        if spec.index_type == "hnsw":
-            index = faiss.IndexHNSWFlat(self._dim, spec.hnsw_m, faiss.METRIC_INNER_PRODUCT)
-            index.hnsw.efConstruction = spec.hnsw_ef_construction
-            return index
-        if spec.index_type == "ivf" and trained_ivf:
-            quantizer = faiss.IndexFlatIP(self._dim)
-            return faiss.IndexIVFFlat(
-                quantizer, self._dim, spec.ivf_nlist, faiss.METRIC_INNER_PRODUCT
-            )
-        return faiss.IndexFlatIP(self._dim)
-
-    def _add_vectors(self, vectors: npt.NDArray[np.float32]) -> None:
-        self._index.add(vectors)
-        spec = self._spec
-        if spec.index_type == "ivf" and self.storage == "flat":
-            total = self._index.ntotal
-            if total >= spec.ivf_train_size:
-                staged = self._index.reconstruct_n(0, total)
-                index = self._new_index(trained_ivf=True)
-                index.train(staged)
-                index.add(staged)
-                self._index = index
-                logger.debug("trained IVF (%d cells) on %d places", spec.ivf_nlist, total)
+        return check_descriptors(descriptors, self._dim)
 
     # ------------------------------------------------------------------ searching
     def search(
@@ -428,18 +355,7 @@ class PlaceDatabase:
         arrays are empty when nothing qualifies.
         """
         query = self.check_descriptors(descriptor)
-        if query.shape[0] != 1:
-            raise ValueError(f"search takes one descriptor, got {query.shape[0]}")
-        if k < 1:
-            raise ValueError(f"k must be >= 1, got {k}")
-        if exclude_recent < 0:
-            raise ValueError(f"exclude_recent must be >= 0 frames, got {exclude_recent}")
-        if exclude_recent_s is not None and not (
-            math.isfinite(exclude_recent_s) and exclude_recent_s >= 0
-        ):
-            raise ValueError(f"exclude_recent_s must be >= 0 seconds, got {exclude_recent_s}")
-        if max_distance_m is not None and pose is None:
-            raise ValueError("max_distance_m needs the query's pose (pose=(x, y, z))")
+        check_search_arguments(query, k, exclude_recent, exclude_recent_s, pose, max_distance_m)
         with self._lock.read():
             allowed = self._columns.allowed_rows(
                 exclude_recent, exclude_recent_s, timestamp, pose, max_distance_m
@@ -447,39 +363,11 @@ class PlaceDatabase:
             if allowed is None or (isinstance(allowed, np.ndarray) and not allowed.any()):
                 return np.empty(0, np.float32), np.empty(0, np.int64)
             stop = allowed if isinstance(allowed, int) else int(allowed.sum())
-            similarities, rows = self._search(query, min(k, stop), allowed)
+            similarities, rows = search_index(self._index, self._spec, query, min(k, stop), allowed)
         keep = rows >= 0
         if min_similarity is not None:
             keep &= similarities >= min_similarity
         return similarities[keep], rows[keep]
-
-    def _search(
-        self, query: npt.NDArray[np.float32], k: int, allowed: int | npt.NDArray[np.bool_]
-    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]:
-        faiss = _faiss()
-        keep_alive: Any = None
-        selector: Any = None
-        if isinstance(allowed, np.ndarray):
-            keep_alive = np.packbits(allowed, bitorder="little")
-            selector = faiss.IDSelectorBitmap(len(allowed), faiss.swig_ptr(keep_alive))
-        elif allowed < self._index.ntotal:
-            selector = faiss.IDSelectorRange(0, allowed)
-        storage = self.storage
-        if storage == "hnsw":
-            params = faiss.SearchParametersHNSW(efSearch=max(self._spec.hnsw_ef_search, k))
-        elif storage == "ivf":
-            params = faiss.SearchParametersIVF(nprobe=self._spec.ivf_nprobe)
-        else:
-            params = faiss.SearchParameters()
-        if selector is not None:
-            params.sel = selector
-        if self._index.ntotal <= _SINGLE_THREAD_MAX_PLACES:
-            # One query: OpenMP start-up costs more than the scan itself (12 ms on 2 threads vs
-            # 1.7 ms on one at 10k places, measured). The setting is the calling thread's.
-            faiss.omp_set_num_threads(1)
-        similarities, rows = self._index.search(query, k, params=params)
-        del keep_alive  # the bitmap must outlive the search call above
-        return similarities[0], rows[0]
 
     def match_at(self, row: int, similarity: float, *, rank: int = 0) -> Match:
         """The :class:`Match` of a stored row with the given similarity (stage-1 score)."""
@@ -758,7 +646,7 @@ class PlaceDatabase:
 
     def _payloads(self) -> dict[str, bytes]:
         payloads = {
-            "faiss": _faiss().serialize_index(self._index).tobytes(),
+            "faiss": faiss_module().serialize_index(self._index).tobytes(),
             "ids": encode_ids(self._ids),
             "metadata": encode_metadata(self._columns),
         }
@@ -886,7 +774,7 @@ class PlaceDatabase:
     ) -> None:
         verification = None if self._signatures is None else self._signatures.spec
         restored = restore_generation(
-            _faiss(), manifest_path, manifest, payloads, self._dim, verification
+            faiss_module(), manifest_path, manifest, payloads, self._dim, verification
         )
         self._index = restored.index
         self._ids = restored.ids
