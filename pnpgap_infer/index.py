@@ -51,14 +51,10 @@ deleted one first, reads the new manifest again (a bounded number of times).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
-import os
 import threading
-import time
 from collections.abc import Sequence
-from contextlib import suppress
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -73,36 +69,31 @@ from ._index_checks import (
     check_search_arguments,
     segment_column,
 )
-from ._index_faiss import add_vectors, faiss_module, new_index, search_index, storage_of
+from ._index_faiss import add_vectors, new_index, search_index, storage_of
 from ._index_files import (
     DATABASE_KIND,
     FORMAT_VERSION,
-    DataFileVanished,
     check_faiss_name_free,
-    copy_model_beside,
-    encode_ids,
-    fsync_dir,
-    generation_pattern,
-    link_current_faiss,
     map_model_path,
-    read_data_files,
     read_manifest,
-    remove_other_generations,
-    sha256_of,
-    verification_of,
-    write_durable,
 )
+from ._index_load import read_generation
 from ._index_memory import ReadWriteLock, as_column
 from ._index_metadata import (
     NO_SEGMENT,
     MetadataColumns,
-    encode_metadata,
     pose_columns,
 )
-from ._index_restore import restore_generation
+from ._index_save import (
+    check_base,
+    encode_payloads,
+    next_generation,
+    same_file,
+    write_generation,
+)
 from ._index_spec import INDEX_TYPES, IndexSpec
 from .contract import DESCRIPTOR_DIM, METRIC
-from .errors import ConcurrentWriteError, IndexMismatchError
+from .errors import IndexMismatchError
 from .locking import DEFAULT_SAVE_LOCK_TIMEOUT_S, DatabaseLock
 from .match import Match
 from .verify.score import DEFAULT_CALIBRATION, ScoreCalibration
@@ -122,9 +113,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-_EXTENSIONS = {"faiss": "faiss", "ids": "ids", "metadata": "npz", "signatures": "sig.npz"}
-_LOAD_ATTEMPTS = 20  # a load retries when a commit deleted a file between manifest and open
 
 
 def manifest_path_for(path: str | Path) -> Path:
@@ -484,111 +472,42 @@ class PlaceDatabase:
                 and the files this save wrote are deleted).
         """
         manifest_path = manifest_path_for(path)
-        folder, stem = manifest_path.parent, manifest_path.stem
-        folder.mkdir(parents=True, exist_ok=True)
+        manifest_path.parent.mkdir(parents=True, exist_ok=True)
         with self._save_lock:
             held = self._writer_lock
-            if held is not None and _same_file(held.manifest_path, manifest_path):
-                self._save_locked(manifest_path, folder, stem, replace)
+            if held is not None and same_file(held.manifest_path, manifest_path):
+                self._save_locked(manifest_path, replace)
             else:
                 lock = DatabaseLock(manifest_path)
                 lock.acquire(lock_timeout_s)
                 try:
-                    self._save_locked(manifest_path, folder, stem, replace)
+                    self._save_locked(manifest_path, replace)
                 finally:
                     lock.release()
         return manifest_path
 
-    def _save_locked(self, manifest_path: Path, folder: Path, stem: str, replace: bool) -> None:
+    def _save_locked(self, manifest_path: Path, replace: bool) -> None:
         """The save itself, under the writer lock of ``manifest_path``."""
         check_faiss_name_free(manifest_path.with_suffix(".faiss"), manifest_path)
-        on_disk = self._check_base(manifest_path, replace)
+        derived_from = None if self.path is None else manifest_path_for(self.path)
+        on_disk = check_base(manifest_path, replace, derived_from, self._generation)
         with self._lock.read():  # only while copying to memory: the disk writes run unlocked
-            payloads = self._payloads()
+            payloads = encode_payloads(self._index, self._ids, self._columns, self._signatures)
             summary = self.summary()
-        generation = self._next_generation(manifest_path, on_disk)
-        names = {key: f"{stem}.g{generation:06d}.{_EXTENSIONS[key]}" for key in payloads}
-        written: list[Path] = []
-        temp = folder / f".{manifest_path.name}.{os.getpid()}.tmp"
-        manifest_written = False
-        try:
-            files: dict[str, dict[str, Any]] = {}
-            for key, data in payloads.items():
-                written.append(folder / names[key])
-                write_durable(folder / names[key], data)
-                files[key] = {"name": names[key], "bytes": len(data), "sha256": sha256_of(data)}
-            model_file = copy_model_beside(manifest_path, self.model_path, self.model_onnx_sha256)
-            summary.pop("stage2")
-            if summary["verification"] is None:
-                summary.pop("verification")
-            else:
-                summary["verification"].pop("bytes_per_place")
-            manifest = summary | {
-                "generation": generation,
-                "files": files,
-                "model_file": model_file,
-            }
-            written.append(temp)
-            write_durable(temp, json.dumps(manifest, indent=2).encode() + b"\n")
-            manifest_written = True
-            os.replace(temp, manifest_path)  # the commit point
-        except BaseException as err:
-            if manifest_written and not os.path.lexists(temp):
-                # Committed just before an interrupt (Ctrl-C) arrived: the files are the
-                # database now.
-                self._generation = generation
-                self.path = manifest_path.with_suffix(".faiss")
-                raise
-            # Nothing names these files yet: removing them keeps a full disk from filling up
-            # with every retry, and the previous generation stays as it was.
-            for leftover in written:
-                with suppress(OSError):
-                    os.remove(leftover)
-            if isinstance(err, OSError) and err.filename is None:
-                # A failed write (disk full, file-size limit) names no file on its own.
-                raise OSError(
-                    err.errno,
-                    f"{manifest_path}: the database could not be saved ({err.strerror}); "
-                    "expected room for its next generation (free disk space or raise the "
-                    "file-size limit); this save's files were removed and the database on "
-                    "disk, if any, is as it was",
-                ) from err
-            raise
-        self._generation = generation
-        self.path = manifest_path.with_suffix(".faiss")
-        try:
-            fsync_dir(folder)
-            link_current_faiss(manifest_path.with_suffix(".faiss"), names["faiss"])
-        except OSError as err:
-            # Committed; only the convenience link (and with it the clean-up, which would
-            # leave it dangling) waits for the next save.
-            logger.warning("%s: saved, but index.faiss was not re-pointed: %s", manifest_path, err)
-            return
-        remove_other_generations(folder, stem, keep=set(names.values()))
-        logger.debug(
-            "saved %d places to %s (generation %d)", summary["count"], manifest_path, generation
-        )
+        generation = next_generation(manifest_path, self._generation, on_disk)
 
-    def _check_base(self, manifest_path: Path, replace: bool) -> int:
-        """The generation on disk (0: none), refusing to overwrite one this copy does not
-        derive from: another writer's newer commit, or an unrelated database."""
-        if not manifest_path.exists():
-            return 0
-        facts = read_manifest(manifest_path)
-        current = int(facts["generation"])
-        derived = self.path is not None and _same_file(manifest_path_for(self.path), manifest_path)
-        if replace or (derived and current == self._generation):
-            return current
-        if derived:
-            raise ConcurrentWriteError(
-                f"{manifest_path}: generation {current} was saved by another writer after this "
-                f"copy was loaded or saved (generation {self._generation}); saving would drop "
-                "its places. Nothing was written: load the database again, add to it, then save"
-            )
-        raise ConcurrentWriteError(
-            f"{manifest_path}: already holds a database ({facts['count']} places, generation "
-            f"{current}) that this one was not loaded from; saving would replace it. Nothing "
-            "was written: load it to add to it, save elsewhere, or pass replace=True"
+        def committed() -> None:
+            self._generation = generation
+            self.path = manifest_path.with_suffix(".faiss")
+
+        write_generation(
+            manifest_path,
+            payloads,
+            summary,
+            generation,
+            self.model_path,
+            self.model_onnx_sha256,
+            committed,
         )
 
     # ------------------------------------------------------------------ writer lock
@@ -608,7 +527,7 @@ class PlaceDatabase:
         manifest_path = manifest_path_for(target)
         with self._save_lock:
             held = self._writer_lock
-            if held is not None and _same_file(held.manifest_path, manifest_path):
+            if held is not None and same_file(held.manifest_path, manifest_path):
                 return
             lock = DatabaseLock(manifest_path)
             manifest_path.parent.mkdir(parents=True, exist_ok=True)
@@ -643,26 +562,6 @@ class PlaceDatabase:
         trace: TracebackType | None,
     ) -> None:
         self.close()
-
-    def _payloads(self) -> dict[str, bytes]:
-        payloads = {
-            "faiss": faiss_module().serialize_index(self._index).tobytes(),
-            "ids": encode_ids(self._ids),
-            "metadata": encode_metadata(self._columns),
-        }
-        if self._signatures is not None:
-            payloads["signatures"] = self._signatures.encode()
-        return payloads
-
-    def _next_generation(self, manifest_path: Path, on_disk: int) -> int:
-        """One past every generation seen: ours, the manifest's and stray files of crashed saves."""
-        highest = max(self._generation, on_disk)
-        pattern = generation_pattern(manifest_path.stem)
-        for entry in manifest_path.parent.iterdir():
-            found = pattern.match(entry.name)
-            if found:
-                highest = max(highest, int(found.group(1)))
-        return highest + 1
 
     @classmethod
     def load(
@@ -711,91 +610,23 @@ class PlaceDatabase:
         expected_model_sha256: str | None,
         expected_dim: int | None,
     ) -> PlaceDatabase:
-        for attempt in range(_LOAD_ATTEMPTS):
-            manifest = read_manifest(manifest_path)
-            database = cls._from_manifest(manifest_path, manifest, expected_model_sha256)
-            if expected_dim is not None and database.descriptor_dim != expected_dim:
-                raise IndexMismatchError(
-                    f"{manifest_path}: database holds {database.descriptor_dim}-d descriptors, "
-                    f"the model makes {expected_dim}-d ones"
-                )
-            keys = ("faiss", "ids", "metadata") + (("signatures",) if database.verification else ())
-            try:
-                payloads = read_data_files(manifest_path, manifest["files"], keys)
-            except DataFileVanished as vanished:
-                # A writer may have committed a newer generation and deleted this one
-                # between our reading the manifest and opening its files: read it again.
-                if attempt + 1 < _LOAD_ATTEMPTS and _generation_moved(manifest_path, manifest):
-                    time.sleep(0.001 * attempt)
-                    continue
-                raise IndexMismatchError(
-                    f"{vanished.path}: missing; the manifest {manifest_path} names it (files "
-                    "moved or deleted?)"
-                ) from vanished
-            database._restore(manifest_path, manifest, payloads)
-            return database
-        raise AssertionError("unreachable: the last attempt returns or raises")
-
-    @classmethod
-    def _from_manifest(
-        cls, manifest_path: Path, manifest: dict[str, Any], expected_model_sha256: str | None
-    ) -> PlaceDatabase:
-        """An empty database with the manifest's settings, each checked first."""
-        dim = int(manifest["descriptor_dim"])
-        for key in ("model_onnx_sha256", "model_path"):
-            if manifest.get(key) is not None and not isinstance(manifest[key], str):
-                raise IndexMismatchError(
-                    f"{manifest_path}: manifest key {key!r} must be text, found "
-                    f"{type(manifest[key]).__name__}"
-                )
-        stored_hash = manifest.get("model_onnx_sha256")
-        if expected_model_sha256 is not None and stored_hash != expected_model_sha256:
-            raise IndexMismatchError(
-                f"{manifest_path}: database was built with model sha256 {stored_hash}, but the "
-                f"model given has sha256 {expected_model_sha256}; rebuild the database with "
-                "this model (pnpgap index build) or use the model it was built with "
-                f"({manifest.get('model_path')})"
-            )
-        try:
-            spec = IndexSpec.from_dict(dict(manifest["index_spec"]))
-        except (TypeError, ValueError) as err:
-            raise IndexMismatchError(f"{manifest_path}: invalid index_spec ({err})") from err
-        verification = verification_of(manifest_path, manifest.get("verification"))
-        return cls(
-            dim,
-            spec=spec,
-            model_onnx_sha256=stored_hash,
-            model_path=manifest.get("model_path"),
-            verification=verification,
+        loaded = read_generation(manifest_path, expected_model_sha256, expected_dim)
+        settings, restored = loaded.settings, loaded.restored
+        database = cls(
+            settings.descriptor_dim,
+            spec=settings.spec,
+            model_onnx_sha256=settings.model_onnx_sha256,
+            model_path=settings.model_path,
+            verification=settings.verification,
         )
-
-    def _restore(
-        self, manifest_path: Path, manifest: dict[str, Any], payloads: dict[str, bytes]
-    ) -> None:
-        verification = None if self._signatures is None else self._signatures.spec
-        restored = restore_generation(
-            faiss_module(), manifest_path, manifest, payloads, self._dim, verification
-        )
-        self._index = restored.index
-        self._ids = restored.ids
-        self._rows = {scan_id: row for row, scan_id in enumerate(restored.ids)}
-        self._columns = restored.columns
-        self._signatures = restored.signatures
-        self._generation = int(manifest["generation"])
-        self.path = manifest_path.with_suffix(".faiss")
-
-
-def _same_file(first: Path, second: Path) -> bool:
-    """Whether two manifest paths name the same database (spelt differently or not)."""
-    return first == second or first.resolve() == second.resolve()
-
-
-def _generation_moved(manifest_path: Path, manifest: dict[str, Any]) -> bool:
-    """Whether the manifest on disk now names another generation than ``manifest``."""
-    try:
-        return bool(read_manifest(manifest_path)["generation"] != manifest["generation"])
-    except IndexMismatchError:
-        return False
+        database._index = restored.index
+        database._ids = restored.ids
+        database._rows = {scan_id: row for row, scan_id in enumerate(restored.ids)}
+        database._columns = restored.columns
+        database._signatures = restored.signatures
+        database._generation = loaded.generation
+        database.path = manifest_path.with_suffix(".faiss")
+        return database
 
 
 def map_model_file(path: str | Path) -> Path | None:

@@ -17,7 +17,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-import pnpgap_infer.index as index_module
+import pnpgap_infer._index_load as load_module
 from pnpgap_infer.errors import ConcurrentWriteError
 from pnpgap_infer.index import PlaceDatabase
 from pnpgap_infer.locking import lock_path_for
@@ -134,7 +134,7 @@ def test_a_reader_retries_when_a_commit_deletes_its_generation(
 ) -> None:
     manifest = new_map(tmp_path)
     writer = PlaceDatabase.load(manifest)
-    real = index_module.read_data_files
+    real = load_module.read_data_files
     calls = {"n": 0}
 
     def commit_in_between(*args: Any, **kwargs: Any) -> dict[str, bytes]:
@@ -144,7 +144,7 @@ def test_a_reader_retries_when_a_commit_deletes_its_generation(
             writer.save(manifest)  # commits generation 2 and deletes generation 1
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(index_module, "read_data_files", commit_in_between)
+    monkeypatch.setattr(load_module, "read_data_files", commit_in_between)
     loaded = PlaceDatabase.load(manifest)
     assert calls["n"] == 2 and loaded.generation == 2 and len(loaded) == 24
 

@@ -432,14 +432,14 @@ def test_bad_signature_npz_is_one_error(tmp_path: Path) -> None:
 def test_a_failed_save_removes_its_own_files(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import pnpgap_infer.index as index_module
+    import pnpgap_infer._index_save as save_module
 
     database = PlaceDatabase(DIM)
     database.add(unit_rows(5))
     manifest = database.save(tmp_path / "index.faiss")
     before = sorted(p.name for p in tmp_path.iterdir())
     database.add(unit_rows(3, seed=1))
-    real = index_module.write_durable
+    real = save_module.write_durable
     calls = {"n": 0}
 
     def write_then_fail(path: Path, data: bytes | memoryview) -> None:
@@ -449,11 +449,11 @@ def test_a_failed_save_removes_its_own_files(
             raise OSError(28, "No space left on device")
         real(path, data)
 
-    monkeypatch.setattr(index_module, "write_durable", write_then_fail)
+    monkeypatch.setattr(save_module, "write_durable", write_then_fail)
     with pytest.raises(OSError, match="No space"):
         database.save(manifest)
     assert sorted(p.name for p in tmp_path.iterdir()) == before
-    monkeypatch.setattr(index_module, "write_durable", real)
+    monkeypatch.setattr(save_module, "write_durable", real)
     assert len(PlaceDatabase.load(manifest)) == 5
     database.save(manifest)  # the failed save left the base as it was: no stale refusal
     assert len(PlaceDatabase.load(manifest)) == 8

@@ -256,7 +256,7 @@ _CRASH_SCRIPT = textwrap.dedent(
         os.remove(self)
 
     import pathlib
-    import pnpgap_infer.index as index_module
+    import pnpgap_infer._index_save as save_module
     import pnpgap_infer._index_files as files_module
 
     original_write = files_module.write_durable
@@ -272,7 +272,7 @@ _CRASH_SCRIPT = textwrap.dedent(
             os._exit(17)
         original_write(target, data)
 
-    index_module.write_durable = write_durable
+    save_module.write_durable = write_durable
     os.fsync = fsync
     os.replace = replace
     pathlib.Path.unlink = unlink
