@@ -32,7 +32,7 @@ from .progress import track
 from .recognizer import PlaceRecognizer
 from .verify.store import PlaceSignature, VerificationSpec
 
-__all__ = ["BuildSummary", "build_database", "writer_session"]
+__all__ = ["BuildSummary", "build_database", "sigterm_as_interrupt", "writer_session"]
 
 logger = logging.getLogger(__name__)
 
@@ -177,7 +177,7 @@ def build_database(
     # Huge finite coordinates of a corrupt scan overflow in numpy on the way to the non-finite
     # descriptor that flush() reports by name: the warnings would only add noise to that line.
     quiet = np.errstate(over="ignore", invalid="ignore")
-    with _sigterm_as_interrupt() as stop, writer_session(database, db_path), quiet:
+    with sigterm_as_interrupt() as stop, writer_session(database, db_path), quiet:
         try:
             number = -1  # the item's position among count_scans' scans (pose file line)
             for item in track(
@@ -267,12 +267,13 @@ def _describe(err: Exception) -> str:
 
 
 @contextmanager
-def _sigterm_as_interrupt() -> Iterator[threading.Event]:
+def sigterm_as_interrupt() -> Iterator[threading.Event]:
     """Turn SIGTERM (how service managers stop robots) into a stop at the next scan.
 
-    The handler only sets a flag, so a save or a model call in progress finishes; the build
-    then raises KeyboardInterrupt, exactly as Ctrl-C does, after saving. A host application's
-    own SIGTERM handler is left alone, as is any thread but the main one (signals need it).
+    The handler only sets a flag, so a save or a model call in progress finishes; the job
+    (build, replay) then raises KeyboardInterrupt, exactly as Ctrl-C does, after saving. A
+    host application's own SIGTERM handler is left alone, as is any thread but the main one
+    (signals need it).
     """
     stop = threading.Event()
     if threading.current_thread() is not threading.main_thread():

@@ -34,7 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .atomic import atomic_path, write_text_atomic
-from .build import writer_session
+from .build import sigterm_as_interrupt, writer_session
 from .closures import (
     Closure,
     ClosureEvaluation,
@@ -286,13 +286,15 @@ def replay(
     detector = ClosureDetector(recognizer, LoopClosureGate(chosen), exclude_recent=exclude_recent)
     truth_rows: dict[int, npt.NDArray[np.float64]] = {}
     revisits = skipped = 0
-    with writer_session(recognizer.database, db_path):
+    with writer_session(recognizer.database, db_path), sigterm_as_interrupt() as stop:
         started = time.perf_counter()
         number = -1
         try:
             for item in track(
                 items, description="replaying", total=total, show_progress=show_progress
             ):
+                if stop.is_set():
+                    raise KeyboardInterrupt("SIGTERM")
                 number += item.span
                 pose = trajectory.pose(number, item) if trajectory is not None else None
                 true_position = truth.pose(number, item)[:3, 3] if evaluate and truth else None
@@ -322,7 +324,8 @@ def replay(
                 if closure is not None and on_closure is not None:
                     on_closure(closure)
         except KeyboardInterrupt:
-            # Ctrl-C keeps what was done: the map and the closures so far are written first.
+            # Ctrl-C (or SIGTERM) keeps what was done: the map and the closures so far are
+            # written first.
             manifest = recognizer.save(db_path)
             _write_outputs(out, recording, manifest, detector, None, plot=False)
             logger.warning("interrupted: %d scans saved to %s", len(recognizer), manifest)
