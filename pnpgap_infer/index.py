@@ -52,8 +52,6 @@ deleted one first, reads the new manifest again (a bounded number of times).
 from __future__ import annotations
 
 import logging
-import math
-import threading
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
@@ -69,7 +67,7 @@ from ._index_checks import (
     check_search_arguments,
     segment_column,
 )
-from ._index_faiss import add_vectors, new_index, search_index, storage_of
+from ._index_faiss import add_vectors, new_index, storage_of
 from ._index_files import (
     DATABASE_KIND,
     FORMAT_VERSION,
@@ -79,19 +77,11 @@ from ._index_files import (
 )
 from ._index_load import read_generation
 from ._index_memory import ReadWriteLock, as_column
-from ._index_metadata import (
-    NO_SEGMENT,
-    MetadataColumns,
-    pose_columns,
-)
-from ._index_save import (
-    check_base,
-    encode_payloads,
-    next_generation,
-    same_file,
-    write_generation,
-)
+from ._index_metadata import MetadataColumns, pose_columns
+from ._index_save import check_base, encode_payloads, next_generation, write_generation
+from ._index_search import filtered_search, match_of
 from ._index_spec import INDEX_TYPES, IndexSpec
+from ._index_writer import WriterLockSlot
 from .contract import DESCRIPTOR_DIM, METRIC
 from .errors import IndexMismatchError
 from .locking import DEFAULT_SAVE_LOCK_TIMEOUT_S, DatabaseLock
@@ -160,8 +150,7 @@ class PlaceDatabase:
         self._columns = MetadataColumns()
         self._signatures = SignatureStore(verification) if verification is not None else None
         self._lock = ReadWriteLock()
-        self._save_lock = threading.Lock()
-        self._writer_lock: DatabaseLock | None = None
+        self._writer = WriterLockSlot()
         self._generation = 0
         self.path: Path | None = None
 
@@ -345,13 +334,18 @@ class PlaceDatabase:
         query = self.check_descriptors(descriptor)
         check_search_arguments(query, k, exclude_recent, exclude_recent_s, pose, max_distance_m)
         with self._lock.read():
-            allowed = self._columns.allowed_rows(
-                exclude_recent, exclude_recent_s, timestamp, pose, max_distance_m
+            similarities, rows = filtered_search(
+                self._index,
+                self._spec,
+                self._columns,
+                query,
+                k,
+                exclude_recent,
+                exclude_recent_s,
+                timestamp,
+                pose,
+                max_distance_m,
             )
-            if allowed is None or (isinstance(allowed, np.ndarray) and not allowed.any()):
-                return np.empty(0, np.float32), np.empty(0, np.int64)
-            stop = allowed if isinstance(allowed, int) else int(allowed.sum())
-            similarities, rows = search_index(self._index, self._spec, query, min(k, stop), allowed)
         keep = rows >= 0
         if min_similarity is not None:
             keep &= similarities >= min_similarity
@@ -360,23 +354,7 @@ class PlaceDatabase:
     def match_at(self, row: int, similarity: float, *, rank: int = 0) -> Match:
         """The :class:`Match` of a stored row with the given similarity (stage-1 score)."""
         with self._lock.read():
-            pose = self._columns.positions[row]
-            place_pose = self._columns.pose_matrix(row)
-            stamp = float(self._columns.timestamps[row])
-            segment = int(self._columns.segments[row])
-            scan_id = self._ids[row]
-        return Match(
-            rank=rank,
-            row=row,
-            scan_id=scan_id,
-            similarity=similarity,
-            distance=math.sqrt(max(0.0, 2.0 - 2.0 * similarity)),
-            pose=None if np.isnan(pose).any() else (float(pose[0]), float(pose[1]), float(pose[2])),
-            timestamp=None if math.isnan(stamp) else stamp,
-            segment=None if segment == NO_SEGMENT else segment,
-            score=self.score_calibration.stage1(similarity),
-            place_pose=place_pose,
-        )
+            return match_of(self._columns, self._ids, row, similarity, rank, self.score_calibration)
 
     def place_pose(self, row: int) -> npt.NDArray[np.float64] | None:
         """(4, 4) map pose of a stored place, or ``None`` without position and orientation."""
@@ -473,17 +451,9 @@ class PlaceDatabase:
         """
         manifest_path = manifest_path_for(path)
         manifest_path.parent.mkdir(parents=True, exist_ok=True)
-        with self._save_lock:
-            held = self._writer_lock
-            if held is not None and same_file(held.manifest_path, manifest_path):
-                self._save_locked(manifest_path, replace)
-            else:
-                lock = DatabaseLock(manifest_path)
-                lock.acquire(lock_timeout_s)
-                try:
-                    self._save_locked(manifest_path, replace)
-                finally:
-                    lock.release()
+        self._writer.run_holding(
+            manifest_path, lock_timeout_s, lambda: self._save_locked(manifest_path, replace)
+        )
         return manifest_path
 
     def _save_locked(self, manifest_path: Path, replace: bool) -> None:
@@ -524,29 +494,16 @@ class PlaceDatabase:
         target = path if path is not None else self.path
         if target is None:
             raise ValueError("this database was never saved or loaded: give a path to lock")
-        manifest_path = manifest_path_for(target)
-        with self._save_lock:
-            held = self._writer_lock
-            if held is not None and same_file(held.manifest_path, manifest_path):
-                return
-            lock = DatabaseLock(manifest_path)
-            manifest_path.parent.mkdir(parents=True, exist_ok=True)
-            lock.acquire(timeout_s)
-            if held is not None:
-                held.release()
-            self._writer_lock = lock
+        self._writer.acquire(manifest_path_for(target), timeout_s)
 
     def release_writer_lock(self) -> None:
         """Let other processes write the database again (a no-op when no lock is held)."""
-        with self._save_lock:
-            lock, self._writer_lock = self._writer_lock, None
-        if lock is not None:
-            lock.release()
+        self._writer.release()
 
     @property
     def holds_writer_lock(self) -> bool:
         """Whether this database holds a writer lock (:meth:`acquire_writer_lock`)."""
-        return self._writer_lock is not None
+        return self._writer.held
 
     def close(self) -> None:
         """Release the writer lock; the database stays usable in memory."""
@@ -600,7 +557,7 @@ class PlaceDatabase:
             if writer_lock is not None:
                 writer_lock.release()
             raise
-        database._writer_lock = writer_lock
+        database._writer.adopt(writer_lock)
         return database
 
     @classmethod
