@@ -9,6 +9,8 @@ refuses any other layout instead of reading the wrong columns as positions.
 from __future__ import annotations
 
 import logging
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +20,7 @@ import numpy.typing as npt
 from .errors import DatasetError
 
 __all__ = [
+    "MAX_POSE_FILE_BYTES",
     "POSE_FORMATS",
     "Poses",
     "quaternions_of",
@@ -30,17 +33,44 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+#: Largest pose file read (about ten million KITTI lines).
+MAX_POSE_FILE_BYTES = 1 << 30
+
 #: Column count of each pose file layout ``read_poses`` accepts.
 POSE_FORMATS = {3: "xyz", 12: "kitti", 8: "tum"}
 
 
 def read_text_lines(path: Path, what: str) -> list[str]:
+    """The lines of a small text file (poses), read from a regular file of at most
+    :data:`MAX_POSE_FILE_BYTES`: a FIFO would block forever and ``/dev/zero`` never ends.
+
+    Raises:
+        DatasetError: missing, unreadable, special, oversized or non-UTF-8 file.
+    """
     try:
-        return path.read_text(encoding="utf-8").splitlines()
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
     except FileNotFoundError as err:
         raise DatasetError(f"{path}: file not found (expected {what})") from err
+    except OSError as err:
+        raise DatasetError(f"{path}: cannot read {what}: {err}") from err
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise DatasetError(
+                f"{path}: expected a text file of {what}, found a directory or special file"
+            )
+        if info.st_size > MAX_POSE_FILE_BYTES:
+            raise DatasetError(
+                f"{path}: {info.st_size} bytes is larger than the {MAX_POSE_FILE_BYTES} bytes a "
+                f"pose file may have (expected {what})"
+            )
+        with os.fdopen(fd, "rb", closefd=False) as handle:
+            data = handle.read(MAX_POSE_FILE_BYTES + 1)
+        return data.decode("utf-8").splitlines()
     except (OSError, UnicodeDecodeError) as err:
         raise DatasetError(f"{path}: cannot read {what}: {err}") from err
+    finally:
+        os.close(fd)
 
 
 def read_positions(path: str | Path) -> npt.NDArray[np.float64]:
