@@ -8,19 +8,24 @@ names the argument and leaves the database as it was; kept here so
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
 from ._index_metadata import NO_SEGMENT
-from .errors import ModelContractError
+from .errors import IndexMismatchError, ModelContractError
+from .verify.store import PlaceSignature, SignatureStore
 
 __all__ = [
     "UNIT_NORM_TOLERANCE",
     "check_descriptors",
     "check_new_ids",
+    "check_place_arguments",
     "check_search_arguments",
+    "new_ids",
+    "require_signatures",
     "segment_column",
 ]
 
@@ -70,6 +75,36 @@ def segment_column(segments: npt.ArrayLike | None, count: int) -> npt.NDArray[np
     return segment_array.astype(np.int32)
 
 
+def check_place_arguments(
+    count: int,
+    scan_ids: Sequence[str | None] | None,
+    signatures: Sequence[PlaceSignature | None] | None,
+    store: SignatureStore | None,
+    path: Path | None,
+) -> None:
+    """Refuse ids or stage-2 signatures that do not pair one to one with ``count`` descriptors,
+    and signatures for a database (at ``path``) that keeps no stage-2 data.
+
+    Raises:
+        ValueError: names the counts found, or the database.
+    """
+    if scan_ids is not None and len(scan_ids) != count:
+        raise ValueError(f"got {count} descriptors but {len(scan_ids)} scan ids")
+    if signatures is not None:
+        if store is None:
+            raise ValueError(f"{path or 'this database'} keeps no stage-2 data (verification=None)")
+        if len(signatures) != count:
+            raise ValueError(f"got {count} descriptors but {len(signatures)} signatures")
+
+
+def new_ids(start: int, count: int, scan_ids: Sequence[str | None] | None) -> list[str]:
+    """The ids of ``count`` places added at row ``start``: a missing id is its row number."""
+    return [
+        str(start + i) if scan_ids is None or scan_ids[i] is None else str(scan_ids[i])
+        for i in range(count)
+    ]
+
+
 def check_new_ids(ids: list[str], rows: Mapping[str, int]) -> None:
     """Refuse empty, multi-line or duplicate ids (within ``ids`` or against stored ``rows``),
     since ``index.ids`` holds one id per line and a row must be found by its id.
@@ -114,3 +149,19 @@ def check_search_arguments(
         raise ValueError(f"exclude_recent_s must be >= 0 seconds, got {exclude_recent_s}")
     if max_distance_m is not None and pose is None:
         raise ValueError("max_distance_m needs the query's pose (pose=(x, y, z))")
+
+
+def require_signatures(store: SignatureStore | None, path: Path | None) -> SignatureStore:
+    """The stage-2 store of a database, which a database of descriptors only lacks.
+
+    Raises:
+        IndexMismatchError: names the database and what to do instead.
+    """
+    if store is None:
+        where = path if path is not None else "this database"
+        raise IndexMismatchError(
+            f"{where}: holds descriptors only (no stage-2 data), so it cannot verify "
+            "matches; query it with verify=False, or rebuild it with this pnpgap "
+            "(pnpgap index build) to store Scan Contexts"
+        )
+    return store

@@ -64,7 +64,10 @@ from ._index_checks import (
     UNIT_NORM_TOLERANCE,
     check_descriptors,
     check_new_ids,
+    check_place_arguments,
     check_search_arguments,
+    new_ids,
+    require_signatures,
     segment_column,
 )
 from ._index_faiss import add_vectors, new_index, storage_of
@@ -83,7 +86,6 @@ from ._index_search import filtered_search, match_of
 from ._index_spec import INDEX_TYPES, IndexSpec
 from ._index_writer import WriterLockSlot
 from .contract import DESCRIPTOR_DIM, METRIC
-from .errors import IndexMismatchError
 from .locking import DEFAULT_SAVE_LOCK_TIMEOUT_S, DatabaseLock
 from .match import Match
 from .verify.score import DEFAULT_CALIBRATION, ScoreCalibration
@@ -231,21 +233,10 @@ class PlaceDatabase:
         position_array, orientation_array = pose_columns(poses, count)
         time_array = as_column(timestamps, count, (count,), np.float64, "timestamps", np.nan)
         segment_array = segment_column(segments, count)
-        if scan_ids is not None and len(scan_ids) != count:
-            raise ValueError(f"got {count} descriptors but {len(scan_ids)} scan ids")
-        if signatures is not None:
-            if self._signatures is None:
-                raise ValueError(
-                    f"{self.path or 'this database'} keeps no stage-2 data (verification=None)"
-                )
-            if len(signatures) != count:
-                raise ValueError(f"got {count} descriptors but {len(signatures)} signatures")
+        check_place_arguments(count, scan_ids, signatures, self._signatures, self.path)
         with self._lock.write():
             start = self._columns.count
-            ids = [
-                str(start + i) if scan_ids is None or scan_ids[i] is None else str(scan_ids[i])
-                for i in range(count)
-            ]
+            ids = new_ids(start, count, scan_ids)
             check_new_ids(ids, self._rows)
             self._index = add_vectors(self._index, self._spec, vectors)
             self._columns.append(position_array, orientation_array, time_array, segment_array)
@@ -381,25 +372,15 @@ class PlaceDatabase:
         Raises:
             IndexMismatchError: the database keeps no stage-2 data (it names the database).
         """
-        store = self._require_signatures()
+        store = require_signatures(self._signatures, self.path)
         with self._lock.read():
             return store.contexts(rows)
 
     def place_points(self, row: int) -> npt.NDArray[np.float32] | None:
         """Downsampled points stored for ``row`` (sensor frame), or ``None`` if none are kept."""
-        store = self._require_signatures()
+        store = require_signatures(self._signatures, self.path)
         with self._lock.read():
             return store.points(row)
-
-    def _require_signatures(self) -> SignatureStore:
-        if self._signatures is None:
-            where = self.path if self.path is not None else "this database"
-            raise IndexMismatchError(
-                f"{where}: holds descriptors only (no stage-2 data), so it cannot verify "
-                "matches; query it with verify=False, or rebuild it with this pnpgap "
-                "(pnpgap index build) to store Scan Contexts"
-            )
-        return self._signatures
 
     # ------------------------------------------------------------------ saving / loading
     def summary(self) -> dict[str, Any]:
