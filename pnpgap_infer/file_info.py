@@ -4,7 +4,6 @@ an Ouster pcap."""
 from __future__ import annotations
 
 import json
-import struct
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +13,7 @@ from ._index_files import is_database_manifest
 from .errors import ScanFormatError
 from .index import PlaceDatabase, manifest_path_for, map_model_file
 from .io import READERS, inspect_bag, is_bag, pointcloud_topics, read_scan
-from .io.ouster import count_pcap_frames, is_pcap, pcap_metadata
+from .io.ouster import count_pcap_frames, is_pcap, pcap_metadata, pcap_records
 from .se3 import has_orientation
 
 __all__ = ["describe_file", "file_kind"]
@@ -114,10 +113,6 @@ def describe_file(
 
 
 # libpcap magic numbers (microsecond and nanosecond stamps), in file byte order
-_PCAP_MAGIC = {b"\xd4\xc3\xb2\xa1": "<", b"\xa1\xb2\xc3\xd4": ">",
-               b"\x4d\x3c\xb2\xa1": "<", b"\xa1\xb2\x3c\x4d": ">"}  # fmt: skip
-
-
 def _pcap_facts(path: Path, metadata: str | Path | None) -> dict[str, Any]:
     """Sensor facts from the metadata (no SDK needed), packets from the pcap's record headers,
     frames from ouster-sdk (or the line that says how to install it)."""
@@ -134,7 +129,7 @@ def _pcap_facts(path: Path, metadata: str | Path | None) -> dict[str, Any]:
         "path": str(path),
         "metadata": str(meta),
         "bytes": path.stat().st_size,
-        "packets": _pcap_packets(path),
+        "packets": pcap_records(path),
         "sensor": sensor,
     }
     try:
@@ -173,32 +168,6 @@ def _ouster_sensor(meta: Path, values: dict[str, Any]) -> dict[str, Any]:
         "rows": rows,
         "columns_x_rows": f"{columns} x {rows}",
     }
-
-
-def _pcap_packets(path: Path) -> int:
-    """Records in a libpcap file, from the record headers alone (payloads are skipped)."""
-    size = path.stat().st_size
-    with open(path, "rb") as handle:
-        header = handle.read(24)
-        order = _PCAP_MAGIC.get(header[:4])
-        if len(header) < 24 or order is None:
-            raise ScanFormatError(
-                f"{path}: not a libpcap file (magic {header[:4].hex() or 'none'}); expected "
-                "an Ouster recording saved as .pcap"
-            )
-        count, offset = 0, 24
-        while offset + 16 <= size:
-            handle.seek(offset)
-            record = handle.read(16)
-            (captured,) = struct.unpack(f"{order}I", record[8:12])
-            offset += 16 + captured
-            if offset > size:
-                raise ScanFormatError(
-                    f"{path}: record {count} claims {captured} bytes past the end of the file "
-                    "(truncated recording?)"
-                )
-            count += 1
-    return count
 
 
 def _model_facts(path: Path) -> dict[str, Any]:

@@ -113,7 +113,14 @@ def _open_recording(
     recording: Path, topic: str | None, metadata: str | Path | None
 ) -> tuple[int, Iterator[ScanItem]]:
     if is_pcap(recording):
-        return count_pcap_frames(recording, metadata), _pcap_items(recording, metadata)
+        frames = count_pcap_frames(recording, metadata)
+        if not frames:
+            raise ScanFormatError(
+                f"{recording}: no whole lidar frame in the pcap for the sensor its metadata "
+                "describes; expected that sensor's recording (truncated? pnpgap info checks "
+                "its records)"
+            )
+        return frames, _pcap_items(recording, metadata)
     paths = expand_sources([recording])
     return count_scans(paths, topic=topic), iter_scans(paths, topic=topic)
 

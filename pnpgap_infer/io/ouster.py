@@ -10,6 +10,9 @@ echo) are dropped.
 from __future__ import annotations
 
 import logging
+import os
+import stat
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +32,7 @@ __all__ = [
     "is_pcap",
     "iter_pcap_frames",
     "pcap_metadata",
+    "pcap_records",
 ]
 
 logger = logging.getLogger(__name__)
@@ -36,6 +40,9 @@ logger = logging.getLogger(__name__)
 PCAP_SUFFIXES = (".pcap",)
 # Field holding the return strength, by preference (sensor profiles differ in what they send).
 _INTENSITY_FIELDS = ("SIGNAL", "REFLECTIVITY", "NEAR_IR")
+# libpcap magic -> byte order (microsecond and nanosecond variants).
+_PCAP_MAGIC = {b"\xd4\xc3\xb2\xa1": "<", b"\xa1\xb2\xc3\xd4": ">",
+               b"\x4d\x3c\xb2\xa1": "<", b"\xa1\xb2\x3c\x4d": ">"}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -69,17 +76,96 @@ def pcap_metadata(path: str | Path, metadata: str | Path | None = None) -> Path:
         ScanFormatError: the pcap or its metadata is missing (both paths named).
     """
     path = Path(path)
-    if not path.is_file():
-        raise ScanFormatError(f"{path}: pcap file not found")
+    _require_regular(path, "a pcap file")
     found = Path(metadata) if metadata is not None else path.with_suffix(".json")
-    if not found.is_file():
+    if not found.exists():
         raise ScanFormatError(
             f"{path}: an Ouster pcap needs its sensor metadata; expected {found} "
             "(the .json the driver saved with the recording; pass it with --metadata)"
         )
+    _require_regular(found, "an Ouster metadata file")
     if found.stat().st_size > MAX_SCAN_BYTES:
         raise ScanFormatError(f"{found}: {found.stat().st_size} bytes is too large for metadata")
     return found
+
+
+def _require_regular(path: Path, what: str) -> None:
+    """A FIFO would block the reader and a device never ends: only regular files are read.
+
+    ``what`` names the file with its article ("a pcap file")."""
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError as err:
+        raise ScanFormatError(f"{path}: {what.split(' ', 1)[1]} not found") from err
+    except OSError as err:
+        raise ScanFormatError(f"{path}: cannot read {what} ({err.strerror})") from err
+    if not stat.S_ISREG(mode):
+        raise ScanFormatError(f"{path}: expected {what}, found a directory or special file")
+
+
+def pcap_records(path: str | Path) -> int:
+    """Records in a libpcap file, from the record headers alone (payloads are skipped).
+
+    Raises:
+        ScanFormatError: not a libpcap file, or a record runs past the end of the file.
+    """
+    count, truncated = _walk_records(Path(path))
+    if truncated is not None:
+        raise ScanFormatError(truncated)
+    return count
+
+
+def _walk_records(path: Path) -> tuple[int, str | None]:
+    """Whole records of a libpcap file and, when its end is cut, the line that says where.
+
+    Raises:
+        ScanFormatError: not a regular libpcap file.
+    """
+    _require_regular(path, "a pcap file")
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+    except OSError as err:
+        raise ScanFormatError(f"{path}: cannot read the pcap file ({err.strerror})") from err
+    with os.fdopen(fd, "rb") as handle:
+        size = os.fstat(handle.fileno()).st_size
+        header = handle.read(24)
+        order = _PCAP_MAGIC.get(header[:4])
+        if len(header) < 24 or order is None:
+            raise ScanFormatError(
+                f"{path}: not a libpcap file (magic {header[:4].hex() or 'none'}); expected "
+                "an Ouster recording saved as .pcap"
+            )
+        count, offset = 0, 24
+        while offset + 16 <= size:
+            handle.seek(offset)
+            record = handle.read(16)
+            (captured,) = struct.unpack(f"{order}I", record[8:12])
+            if offset + 16 + captured > size:
+                return count, (
+                    f"{path}: record {count} claims {captured} bytes past the end of the file "
+                    "(truncated recording?)"
+                )
+            offset += 16 + captured
+            count += 1
+    if offset != size:
+        where = f"record {count - 1}" if count else "the file header"
+        return count, (
+            f"{path}: {size - offset} bytes after {where} are no whole record "
+            "(truncated recording?)"
+        )
+    return count, None
+
+
+def _check_records(path: Path) -> None:
+    """A recording cut short (power loss) is read up to its last whole record, with a warning:
+    the SDK would stop there without a word."""
+    count, truncated = _walk_records(path)
+    if truncated is not None and truncated not in _WARNED:
+        _WARNED.add(truncated)  # counting the frames and reading them warn once
+        logger.warning("%s; reading the %d whole records before it", truncated, count)
+
+
+_WARNED: set[str] = set()
 
 
 def _sdk() -> tuple[Any, Any]:
@@ -100,8 +186,9 @@ def _open(path: Path, meta: Path) -> Any:
     try:
         return source_type(str(path), meta=[str(meta)])
     except (RuntimeError, ValueError, OSError, KeyError) as err:
+        reason = " ".join(str(err).split())  # the SDK lists its findings on several lines
         raise ScanFormatError(
-            f"{path}: cannot open the pcap with metadata {meta} ({type(err).__name__}: {err})"
+            f"{path}: cannot open the pcap with metadata {meta} ({type(err).__name__}: {reason})"
         ) from err
 
 
@@ -117,6 +204,7 @@ def count_pcap_frames(path: str | Path, metadata: str | Path | None = None) -> i
     """Number of frames :func:`iter_pcap_frames` yields (reads the packets once)."""
     path = Path(path)
     meta = pcap_metadata(path, metadata)
+    _check_records(path)
     source = _open(path, meta)
     try:
         return sum(1 for _ in _frames(source))
@@ -133,12 +221,13 @@ def iter_pcap_frames(path: str | Path, metadata: str | Path | None = None) -> It
 
     Raises:
         ImportError: ``ouster-sdk`` is not installed (the extra is named).
-        ScanFormatError: missing pcap or metadata, metadata the SDK refuses, or a frame
-            larger than :data:`MAX_SCAN_POINTS`.
+        ScanFormatError: missing pcap or metadata, a foreign file, metadata the SDK refuses,
+            or a frame larger than :data:`MAX_SCAN_POINTS` (a cut-off end is a warning).
     """
     path = Path(path)
     meta = pcap_metadata(path, metadata)
     _, core = _sdk()
+    _check_records(path)
     source = _open(path, meta)
     try:
         info = source.sensor_info[0]
