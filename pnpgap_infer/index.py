@@ -80,12 +80,16 @@ from ._index_files import (
 )
 from ._index_load import read_generation
 from ._index_memory import ReadWriteLock, as_column
+from ._index_metadata import NO_SEGMENT as NO_SEGMENT
 from ._index_metadata import MetadataColumns, pose_columns
 from ._index_save import check_base, encode_payloads, next_generation, write_generation
 from ._index_search import filtered_search, match_of
 from ._index_spec import INDEX_TYPES, IndexSpec
 from ._index_writer import WriterLockSlot
 from .contract import DESCRIPTOR_DIM, METRIC
+from .errors import ConcurrentWriteError as ConcurrentWriteError
+from .errors import IndexMismatchError as IndexMismatchError
+from .errors import ModelContractError as ModelContractError
 from .locking import DEFAULT_SAVE_LOCK_TIMEOUT_S, DatabaseLock
 from .match import Match
 from .verify.score import DEFAULT_CALIBRATION, ScoreCalibration
