@@ -8,6 +8,7 @@ contract's preprocessing removes them.
 from __future__ import annotations
 
 import logging
+import stat
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -88,8 +89,24 @@ def _open_reader(path: Path) -> Any:
         raise ImportError(needs("reading rosbags", "rosbags", extras=["rosbag"])) from err
     if not path.exists():
         raise ScanFormatError(f"{path}: bag not found")
+    _require_regular_files(path)
     # ROS2 storage files may lack message definitions; Humble's are the common default.
     return AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+
+
+def _require_regular_files(path: Path) -> None:
+    """Refuse a bag (or a ROS2 bag folder's file) that is a FIFO or a device: the reader would
+    block on it forever or never reach its end."""
+    files = sorted(path.iterdir()) if path.is_dir() else [path]
+    for file in files:
+        try:
+            mode = file.stat().st_mode
+        except OSError as err:
+            raise ScanFormatError(f"{file}: cannot read the bag ({err.strerror})") from err
+        if not (stat.S_ISREG(mode) or (file is not path and stat.S_ISDIR(mode))):
+            raise ScanFormatError(
+                f"{file}: expected a bag file, found a special file (a FIFO or device)"
+            )
 
 
 def _bag_errors() -> tuple[type[BaseException], ...]:
