@@ -28,6 +28,9 @@ __all__ = ["ClosureOutput", "RosClosureCore", "stamp_seconds"]
 
 logger = logging.getLogger(__name__)
 
+#: Odometry quaternions shorter than this are not rotations (zero or denormal).
+_MIN_QUAT_NORM = 1e-6
+
 
 def stamp_seconds(stamp: Any) -> float:
     """Seconds of a ROS time: ``sec``/``nanosec`` (ROS 2, rosbags) or ``secs``/``nsecs`` (rospy)."""
@@ -92,6 +95,10 @@ class RosClosureCore:
         odometry_window: odometry messages kept for interpolation.
         tolerance_s: a cloud this far outside the buffered odometry still takes its end pose;
             farther, its pose is unknown (the closure then has no odometry part).
+
+    Attributes:
+        clouds, skipped: clouds received, and those skipped as undecodable or too small.
+        bad_odometry: odometry messages dropped (non-finite, or a zero quaternion).
     """
 
     def __init__(
@@ -109,21 +116,32 @@ class RosClosureCore:
         self._samples: list[tuple[list[float], list[float]]] = []
         self.clouds = 0
         self.skipped = 0
+        self.bad_odometry = 0
 
     def on_odometry(self, msg: Any) -> None:
         """Buffer a ``nav_msgs/Odometry`` or ``geometry_msgs/PoseStamped`` message."""
         pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
         p, q = pose.position, pose.orientation
         stamp = stamp_seconds(msg.header.stamp)
+        position = [float(p.x), float(p.y), float(p.z)]
+        quat = [float(q.x), float(q.y), float(q.z), float(q.w)]
+        if not (
+            np.isfinite([stamp, *position, *quat]).all() and np.linalg.norm(quat) > _MIN_QUAT_NORM
+        ):
+            # One bad sample (an uninitialised driver sends an all-zero quaternion) would
+            # make every cloud interpolated next to it fail: it is dropped instead.
+            self.bad_odometry += 1
+            logger.warning(
+                "dropping odometry at %.6f s: position %s, quaternion %s (expected finite "
+                "numbers and a non-zero quaternion)",
+                stamp,
+                position,
+                quat,
+            )
+            return
         where = bisect.bisect_right(self._times, stamp)
         self._times.insert(where, stamp)
-        self._samples.insert(
-            where,
-            (
-                [float(p.x), float(p.y), float(p.z)],
-                [float(q.x), float(q.y), float(q.z), float(q.w)],
-            ),
-        )
+        self._samples.insert(where, (position, quat))
         del self._times[: -self.odometry_window]
         del self._samples[: -self.odometry_window]
 
