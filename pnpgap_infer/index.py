@@ -47,6 +47,11 @@ writer that wants the map to itself for a whole session loads with ``lock=True``
 their save. Clean-up runs under the lock, so it never deletes another writer's files in
 flight. A load opens all data files right after reading the manifest and, when a commit
 deleted one first, reads the new manifest again (a bounded number of times).
+
+This module is the class and its contract; the work is in private modules, one job each:
+input checks ``_index_checks``, FAISS calls ``_index_faiss``, filtered search ``_index_search``,
+saving ``_index_save``, loading ``_index_load``, the held writer lock ``_index_writer``, and the
+file formats ``_index_files``, ``_index_metadata``, ``_index_npz``, ``_index_restore``.
 """
 
 from __future__ import annotations
