@@ -177,7 +177,7 @@ def build_database(
     # Huge finite coordinates of a corrupt scan overflow in numpy on the way to the non-finite
     # descriptor that flush() reports by name: the warnings would only add noise to that line.
     quiet = np.errstate(over="ignore", invalid="ignore")
-    with sigterm_as_interrupt() as stop, writer_session(database, db_path), quiet:
+    with sigterm_as_interrupt() as stop, writer_session(database, db_path, new_map=True), quiet:
         try:
             number = -1  # the item's position among count_scans' scans (pose file line)
             for item in track(
@@ -237,15 +237,18 @@ def build_database(
 
 
 @contextmanager
-def writer_session(database: PlaceDatabase, db_path: Path) -> Iterator[None]:
-    """Hold an existing map's writer lock for a whole job, so a second job writing it fails
-    before it describes anything (naming the running one) instead of at its first save.
+def writer_session(
+    database: PlaceDatabase, db_path: Path, *, new_map: bool = False
+) -> Iterator[None]:
+    """Hold a map's writer lock for a whole job, so a second job writing it fails before it
+    describes anything (naming the running one) instead of at its first save.
 
     Waits up to ``DEFAULT_SAVE_LOCK_TIMEOUT_S`` for a writer that is only saving. A map that
-    does not exist yet is not locked before its first save (bad input then leaves no folder
-    behind); that save still takes the lock and refuses to replace another job's new map.
+    does not exist yet is locked only with ``new_map`` (a build, which saves in any case);
+    otherwise bad input leaves no folder behind, and the first save still takes the lock and
+    refuses to replace another job's new map.
     """
-    if database.holds_writer_lock or not manifest_path_for(db_path).exists():
+    if database.holds_writer_lock or not (new_map or manifest_path_for(db_path).exists()):
         yield
         return
     database.acquire_writer_lock(db_path, timeout_s=DEFAULT_SAVE_LOCK_TIMEOUT_S)

@@ -91,3 +91,19 @@ def test_the_lock_is_held_during_a_build_and_released_after_it(
     lock.acquire()
     lock.release()
     assert len(PlaceDatabase.load(db)) == 7
+
+
+def test_two_builds_of_a_new_map_do_not_both_run(
+    tmp_path: Path, model: Path, folder: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    db = tmp_path / "new" / "index.faiss"
+    db.parent.mkdir()
+    monkeypatch.setattr(build_module, "DEFAULT_SAVE_LOCK_TIMEOUT_S", 0.2)
+    first = DatabaseLock(manifest_path_for(db))
+    first.acquire()  # the first build of this map is running and has saved nothing yet
+    described: list[int] = []
+    monkeypatch.setattr(build_module, "preprocess_scan", lambda *a, **k: described.append(1))
+    with pytest.raises(ConcurrentWriteError, match="is writing"):
+        build_database([folder], db, model=model)
+    assert not described and not manifest_path_for(db).exists()
+    first.release()
