@@ -22,7 +22,14 @@ from types import FrameType
 import numpy as np
 import numpy.typing as npt
 
-from .errors import DatasetError, IndexMismatchError, PnpgapError, ScanFormatError
+from ._index_files import read_manifest
+from .errors import (
+    ConcurrentWriteError,
+    DatasetError,
+    IndexMismatchError,
+    PnpgapError,
+    ScanFormatError,
+)
 from .index import IndexSpec, PlaceDatabase, manifest_path_for
 from .io.sources import ScanItem, count_scans, expand_sources, iter_scans
 from .locking import DEFAULT_SAVE_LOCK_TIMEOUT_S
@@ -253,9 +260,24 @@ def writer_session(
         return
     database.acquire_writer_lock(db_path, timeout_s=DEFAULT_SAVE_LOCK_TIMEOUT_S)
     try:
+        _check_unchanged(database, manifest_path_for(db_path))
         yield
     finally:
         database.release_writer_lock()
+
+
+def _check_unchanged(database: PlaceDatabase, manifest: Path) -> None:
+    """Fail now, not at the first save, when another job saved the map while this one
+    waited for its lock (this copy would drop that job's places)."""
+    if not manifest.exists():
+        return
+    generation = int(read_manifest(manifest)["generation"])
+    if database.path is not None and generation == database.generation:
+        return
+    raise ConcurrentWriteError(
+        f"{manifest}: another job saved this map (generation {generation}) while this one "
+        "waited for it; nothing was written: run this one again with --append to add to it"
+    )
 
 
 def _known(item: ScanItem, database: PlaceDatabase, pending_ids: list[str]) -> bool:

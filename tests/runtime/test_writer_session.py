@@ -107,3 +107,28 @@ def test_two_builds_of_a_new_map_do_not_both_run(
         build_database([folder], db, model=model)
     assert not described and not manifest_path_for(db).exists()
     first.release()
+
+
+def test_a_map_saved_by_another_job_while_this_one_waited_fails_before_any_work(
+    tmp_path: Path,
+) -> None:
+    from pnpgap_infer.build import writer_session
+
+    db = tmp_path / "map" / "index.faiss"
+    rows = np.eye(8, dtype=np.float32)
+    original = PlaceDatabase(8)
+    original.add(rows[:2])
+    original.save(db)
+    stale = PlaceDatabase.load(db)
+    other = PlaceDatabase.load(db)
+    other.add(rows[2:4])
+    other.save(db)  # the other job's commit, while this one waited for the lock
+    for copy in (stale, PlaceDatabase(8)):  # an --append copy, and a job's brand-new map
+        with (
+            pytest.raises(ConcurrentWriteError, match="run this one again with --append"),
+            writer_session(copy, db, new_map=True),
+        ):
+            pytest.fail("the job must not start")
+        assert not copy.holds_writer_lock
+    with writer_session(PlaceDatabase.load(db), db):  # an up-to-date copy goes ahead
+        pass
