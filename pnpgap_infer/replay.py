@@ -276,6 +276,17 @@ def replay(
         )
     db_path = database_path(db)
     out = Path(out_dir) if out_dir is not None else db_path.parent
+    # Checked before the loop: the outputs are written after it, when the work is done.
+    blocked = next((p for p in (out, *out.parents) if p.exists() and not p.is_dir()), None)
+    if blocked is not None:
+        raise NotADirectoryError(
+            f"{blocked}: is a file; the replay's outputs go into a folder (--out {out})"
+        )
+    if topic is not None and not is_bag(recording):
+        raise ScanFormatError(
+            f"{recording}: --topic {topic!r} selects a bag's PointCloud2 topic; this "
+            "recording is not a bag"
+        )
     total, items = _open_recording(recording, topic, metadata)
     trajectory = _trajectory(poses, odom_topic, recording, total, tf_child)
     truth = (

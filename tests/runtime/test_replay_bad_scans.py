@@ -60,3 +60,14 @@ def test_a_build_skipping_a_corrupt_scan_prints_no_numpy_warnings(
             [folder], tmp_path / "b" / "index.faiss", model=model, skip_bad=True
         )
     assert (summary.added, summary.skipped_bad) == (5, 1)
+
+
+def test_an_out_that_is_a_file_or_a_topic_for_a_folder_fails_before_the_loop(
+    folder: Path, model: Path, tmp_path: Path
+) -> None:
+    (tmp_path / "taken").write_text("not a folder")
+    with pytest.raises(NotADirectoryError, match=r"taken: is a file; the replay's outputs"):
+        replay(folder, tmp_path / "map", model=model, out_dir=tmp_path / "taken" / "run")
+    with pytest.raises(ScanFormatError, match=r"scans: --topic '/points' selects a bag's"):
+        replay(folder, tmp_path / "map", model=model, topic="/points")
+    assert not (tmp_path / "map").exists()  # no work was done, and none was lost
