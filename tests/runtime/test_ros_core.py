@@ -145,10 +145,12 @@ PUBLISHER = textwrap.dedent(
     import json, sys, time
     import numpy as np
     import rospy
+    from geometry_msgs.msg import PoseWithCovarianceStamped
     from nav_msgs.msg import Odometry
     from sensor_msgs.msg import PointCloud2, PointField
     from std_msgs.msg import String
     from std_srvs.srv import Trigger
+    from visualization_msgs.msg import MarkerArray
 
     data = np.load(sys.argv[1])
     scans = [data[f"scan{i}"] for i in range(int(data["count"]))]
@@ -156,6 +158,13 @@ PUBLISHER = textwrap.dedent(
     rospy.init_node("pnpgap_test_publisher")
     received = []
     rospy.Subscriber("/pnpgap/closure_ids", String, lambda m: received.append(json.loads(m.data)))
+    edges, markers = [], []
+    def on_edge(m):
+        p = m.pose.pose.position
+        edges.append({"place": m.header.frame_id, "xyz": [p.x, p.y, p.z],
+                      "cov0": m.pose.covariance[0]})
+    rospy.Subscriber("/pnpgap/closure", PoseWithCovarianceStamped, on_edge)
+    rospy.Subscriber("/pnpgap/markers", MarkerArray, lambda m: markers.append(len(m.markers)))
     clouds = rospy.Publisher("/points", PointCloud2, queue_size=100)
     odom = rospy.Publisher("/odom", Odometry, queue_size=100)
     deadline = time.time() + 60
@@ -186,7 +195,11 @@ PUBLISHER = textwrap.dedent(
     time.sleep(1.5)
     rospy.wait_for_service("/pnpgap/save", timeout=30)
     saved = rospy.ServiceProxy("/pnpgap/save", Trigger)()
-    print(json.dumps({"closures": received, "saved": saved.success, "message": saved.message}))
+    rospy.wait_for_service("/pnpgap/load", timeout=30)
+    loaded = rospy.ServiceProxy("/pnpgap/load", Trigger)()
+    print(json.dumps({"closures": received, "saved": saved.success, "message": saved.message,
+                      "edges": edges, "markers": markers, "loaded": loaded.success,
+                      "load_message": loaded.message}))
     """
 )
 
@@ -250,3 +263,12 @@ def test_ros1_node_publishes_the_expected_closures_against_a_real_master(
     assert got == [(o.closure.query_row, o.closure.place_row) for o in expected]
     assert report["saved"], report["message"]
     assert (tmp_path / "map" / "index.json").is_file()
+    # The pose-graph edge of each closure: place id as frame, relative pose, covariance
+    # (ids are frame@stamp; rospy's float times round the nanoseconds differently).
+    assert [e["place"] for e in report["edges"]] == [c["place"] for c in report["closures"]]
+    assert len(report["edges"]) == len(expected)
+    for edge, out in zip(report["edges"], expected, strict=True):
+        np.testing.assert_allclose(edge["xyz"], out.position, atol=1e-6)
+        assert edge["cov0"] == pytest.approx(out.covariance[0])
+    assert report["markers"] and report["markers"][-1] >= 1  # one line per closure, latched
+    assert report["loaded"], report["load_message"]
