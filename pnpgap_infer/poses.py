@@ -222,22 +222,22 @@ def trajectory_from_samples(
     finite = np.isfinite(times) & np.isfinite(xyz).all(axis=1) & np.isfinite(quats).all(axis=1)
     if not finite.all():
         raise DatasetError(f"{source}: sample {int(np.flatnonzero(~finite)[0])} is not finite")
-    norms = np.linalg.norm(quats, axis=1)
+    norms = _norms(quats)
     if (norms < 1e-9).any():
         raise DatasetError(
             f"{source}: sample {int(np.flatnonzero(norms < 1e-9)[0])} has a zero quaternion"
         )
     order = np.argsort(times, kind="stable")
-    times, xyz, quats, norms = times[order], xyz[order], quats[order], norms[order]
+    times, xyz, quats = times[order], xyz[order], quats[order]
     keep = np.append(times[1:] != times[:-1], True)
-    wxyz = quats[:, [3, 0, 1, 2]] / norms[:, None]
+    wxyz = _unit(quats[:, [3, 0, 1, 2]])
     return Poses("tum", xyz[keep].copy(), _rotation_matrices(wxyz[keep]), times[keep].copy())
 
 
 def rotations_of(quaternions_xyzw: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """(M, 4) quaternions ``qx qy qz qw`` (ROS and TUM order) -> (M, 3, 3) rotations."""
     quats = np.asarray(quaternions_xyzw, dtype=np.float64).reshape(-1, 4)
-    wxyz = quats[:, [3, 0, 1, 2]] / np.linalg.norm(quats, axis=1, keepdims=True)
+    wxyz = _unit(quats[:, [3, 0, 1, 2]])
     return _rotation_matrices(wxyz)
 
 
@@ -305,25 +305,43 @@ def read_poses(path: str | Path) -> Poses:
             f"{path}: TUM pose {bad} has time {stamps[bad]} after {stamps[bad - 1]}; "
             "times must increase"
         )
-    norms = np.linalg.norm(table[:, 4:8], axis=1)
+    norms = _norms(table[:, 4:8])
     if (norms < 1e-9).any():
         bad = int(np.flatnonzero(norms < 1e-9)[0])
         raise DatasetError(f"{path}: TUM pose {bad} has a zero quaternion (qx qy qz qw)")
-    quats = table[:, [7, 4, 5, 6]] / norms[:, None]  # (w, x, y, z)
+    quats = _unit(table[:, [7, 4, 5, 6]])  # (w, x, y, z)
     return Poses("tum", table[:, 1:4].copy(), _rotation_matrices(quats), stamps.copy())
 
 
 def _check_rotations(path: Path, rotations: npt.NDArray[np.float64]) -> None:
     # KITTI files are written with 6-9 significant digits; 1e-3 separates those from non-rotations.
-    error = np.abs(rotations @ rotations.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(rotations)
-    bad = np.flatnonzero((error > 1e-3) | (np.abs(det - 1.0) > 1e-3))
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries: inf, refused below
+        error = np.abs(rotations @ rotations.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(rotations)
+    bad = np.flatnonzero(~((error <= 1e-3) & (np.abs(det - 1.0) <= 1e-3)))  # NaN is bad too
     if len(bad):
         raise DatasetError(
             f"{path}: KITTI pose {int(bad[0])} has a 3x3 part that is not a rotation "
             f"(|R R^T - I| = {error[bad[0]]:.3g}, det {det[bad[0]]:.3g}); expected 12 columns "
             "r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz"
         )
+
+
+def _norms(quats: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Row norms, scaled by the largest component first: 1e308 components do not overflow
+    to inf (which made such a quaternion the identity rotation)."""
+    scale = np.abs(quats).max(axis=1)
+    safe = np.where(scale > 0, scale, 1.0)
+    norms: npt.NDArray[np.float64] = scale * np.linalg.norm(quats / safe[:, None], axis=1)
+    return norms
+
+
+def _unit(quats: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Rows divided by their :func:`_norms` (callers refuse zero rows first)."""
+    scale = np.abs(quats).max(axis=1, keepdims=True)
+    scaled = quats / np.where(scale > 0, scale, 1.0)
+    unit: npt.NDArray[np.float64] = scaled / np.linalg.norm(scaled, axis=1, keepdims=True)
+    return unit
 
 
 def _rotation_matrices(quats: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:

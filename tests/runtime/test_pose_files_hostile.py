@@ -61,3 +61,22 @@ def test_any_pose_file_bytes_give_poses_or_one_pnpgap_error(tmp_path: Path, data
     except PnpgapError:
         return
     assert isinstance(poses, Poses) and poses.positions.shape[1:] == (3,)
+
+
+def test_huge_quaternion_components_keep_their_rotation(tmp_path: Path) -> None:
+    import numpy as np
+
+    from pnpgap_infer.poses import rotations_of, trajectory_from_samples
+
+    path = tmp_path / "poses.tum"
+    path.write_text("0 1 2 3 1e308 1e308 0 1\n1 1 2 3 1e200 0 0 1e200\n")
+    half_turn = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])  # 180 deg about (1, 1, 0)
+    quarter = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # 90 deg about x
+    rotations = read_poses(path).rotations
+    assert rotations is not None
+    np.testing.assert_allclose(rotations[0], half_turn, atol=1e-12)
+    np.testing.assert_allclose(rotations[1], quarter, atol=1e-12)
+    np.testing.assert_allclose(rotations_of([[1e308, 1e308, 0, 1]])[0], half_turn, atol=1e-12)
+    samples = trajectory_from_samples([0.0], [[0, 0, 0]], [[1e308, 1e308, 0, 1]], source="s")
+    assert samples.rotations is not None
+    np.testing.assert_allclose(samples.rotations[0], half_turn, atol=1e-12)
