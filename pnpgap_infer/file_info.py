@@ -76,6 +76,8 @@ def describe_file(
             has no metadata.
     """
     path = Path(path)
+    if path.is_dir() and not is_bag(path) and _is_database_manifest(path / "index.json"):
+        path = path / "index.faiss"  # a map folder, as `index build --db map/` writes it
     kind = "scan" if format is not None else file_kind(path)
     if kind == "model":
         return _model_facts(path.with_suffix(".onnx"))

@@ -36,7 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .assets import default_model_path
-from .errors import IndexMismatchError, ModelFileError
+from .errors import IndexMismatchError, ModelFileError, ScanFormatError
 from .fleet.backend import PlaceBackend
 from .fleet.factory import open_place_backend, save_backend
 from .fleet.uri import is_backend_uri
@@ -233,7 +233,9 @@ class PlaceRecognizer:
             ScanFormatError: malformed points. EmptyScanError: too few valid points.
         """
         batch = preprocess_scan(points, self._model.preprocess, source=source)[np.newaxis]
-        descriptor: npt.NDArray[np.float32] = self._model.embed(batch)[0]
+        descriptor: npt.NDArray[np.float32] = _finite_descriptors(
+            self._model.embed(batch), batch, [source]
+        )[0]
         return descriptor
 
     def describe_batch(
@@ -252,10 +254,10 @@ class PlaceRecognizer:
             raise ValueError(f"got {count} scans but {len(sources)} source names")
         config = self._model.preprocess
         batch = np.empty((count, config.num_points, 3), dtype=np.float32)
+        names = list(sources) if sources is not None else [f"scan[{i}]" for i in range(count)]
         for i in range(count):
-            name = sources[i] if sources is not None else f"scan[{i}]"
-            batch[i] = preprocess_scan(scans[i], config, source=name)
-        return self._model.embed(batch)
+            batch[i] = preprocess_scan(scans[i], config, source=names[i])
+        return _finite_descriptors(self._model.embed(batch), batch, names)
 
     def signature(self, points: npt.ArrayLike, *, source: str = "scan") -> PlaceSignature | None:
         """Stage-2 data of one raw scan for this database (``None`` if it keeps none)."""
@@ -580,6 +582,28 @@ class PlaceRecognizer:
                 f"the model has {self._model.onnx_sha256}"
             )
         return database
+
+
+def _finite_descriptors(
+    descriptors: npt.NDArray[np.float32],
+    batch: npt.NDArray[np.float32],
+    sources: Sequence[str],
+) -> npt.NDArray[np.float32]:
+    """The descriptors, or one line naming the first scan whose descriptor is NaN or inf.
+
+    Finite but absurd coordinates (random bytes read as float32 reach 1e38) overflow the
+    network; the scan, not the model, is at fault, so the message names the scan.
+    """
+    bad = np.flatnonzero(~np.isfinite(descriptors).all(axis=1))
+    if bad.size == 0:
+        return descriptors
+    first = int(bad[0])
+    with np.errstate(over="ignore", invalid="ignore"):
+        peak = float(np.nanmax(np.abs(batch[first]))) if batch[first].size else float("nan")
+    raise ScanFormatError(
+        f"{sources[first]}: the descriptor came out NaN or inf; the scan's coordinates reach "
+        f"{peak:.3g} m, so the file is probably not a point cloud of this format"
+    )
 
 
 def _position(pose: npt.ArrayLike) -> npt.NDArray[np.float64]:

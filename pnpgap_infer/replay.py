@@ -45,12 +45,13 @@ from .closures import (
     write_tum,
 )
 from .detector import DEFAULT_EXCLUDE_RECENT, ClosureDetector
-from .errors import DatasetError, ModelContractError, ScanFormatError
+from .errors import DatasetError, ScanFormatError
 from .gate import GateConfig, LoopClosureGate
 from .index import manifest_path_for
 from .io import is_bag
 from .io.ouster import count_pcap_frames, is_pcap, iter_pcap_frames
 from .io.sources import ScanItem, count_scans, expand_sources, iter_scans
+from .map_paths import database_path
 from .poses import Poses, read_poses
 from .progress import track
 from .recognizer import PlaceRecognizer
@@ -99,14 +100,6 @@ class ReplaySummary:
     def rate_hz(self) -> float:
         """Scans processed per second of wall time."""
         return self.scans / self.seconds if self.seconds > 0 else 0.0
-
-
-def database_path(db: str | Path) -> Path:
-    """``map/`` (a folder, or a name without suffix) -> ``map/index.faiss``; files unchanged."""
-    path = Path(db)
-    if path.is_dir() or not path.suffix:
-        return path / "index.faiss"
-    return path
 
 
 def _open_recording(
@@ -322,7 +315,6 @@ def replay(
                     closure = _process(
                         detector,
                         points,
-                        item.scan_id,
                         scan_id=_unique_id(recognizer, item.scan_id),
                         stamp_s=item.timestamp,
                         pose=pose,
@@ -374,23 +366,15 @@ def replay(
 def _process(
     detector: ClosureDetector,
     points: npt.NDArray[np.float32],
-    source: str,
     **step: Any,
 ) -> Closure | None:
     """``detector.process`` for one scan of the recording; a corrupt scan whose descriptor is
-    not finite is a :class:`ScanFormatError` naming it (so ``skip_bad`` can skip it)."""
+    not finite is a :class:`ScanFormatError` naming it (the recognizer raises it), so
+    ``skip_bad`` can skip it."""
     # Huge finite coordinates (random bytes read as float32 reach 1e38) overflow on the way:
-    # the warnings say nothing the error below does not.
+    # the warnings say nothing the error does not.
     with np.errstate(over="ignore", invalid="ignore"):
-        try:
-            return detector.process(points, **step)
-        except ModelContractError:
-            if np.isfinite(detector.recognizer.describe(points)).all():
-                raise  # the model's fault, not this scan's
-            raise ScanFormatError(
-                f"{source}: the model gave a non-finite descriptor (coordinates too large or "
-                "garbage data?); expected a scan in metres"
-            ) from None
+        return detector.process(points, **step)
 
 
 def _unique_id(recognizer: PlaceRecognizer, scan_id: str) -> str:

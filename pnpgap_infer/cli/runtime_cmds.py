@@ -17,6 +17,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from ..index import INDEX_TYPES
+from ..map_paths import database_path
 from .app import app
 
 index_app = typer.Typer(
@@ -132,7 +133,7 @@ def index_build(
 
     summary = build_database(
         scans,
-        db,
+        database_path(db),
         model=model,
         poses=poses,
         format=format,
@@ -232,9 +233,7 @@ def query(
     points, source = read_recorded_scan(
         scan, format=format, topic=topic, index=index, metadata=metadata
     )
-    database: str | Path = db if is_backend_uri(db) else Path(db)
-    if isinstance(database, Path) and database.is_dir():  # a map folder, as replay writes it
-        database = database / "index.faiss"
+    database: str | Path = db if is_backend_uri(db) else database_path(db)
     recognizer = PlaceRecognizer(model, database, threads=threads)
     matches = recognizer.query(
         points,
@@ -312,7 +311,7 @@ def index_export_milvus(
         )
     if is_backend_uri(source):
         summary = export_from_milvus(
-            source, Path(to), robot_id=robot, session_id=session, replace=replace
+            source, database_path(to), robot_id=robot, session_id=session, replace=replace
         )
     else:
         if robot is not None or session is not None:
@@ -320,7 +319,7 @@ def index_export_milvus(
                 "--robot/--session select places of a fleet map; to label exported places, "
                 "put ?robot=...&session=... on the --to URI"
             )
-        summary = export_to_milvus(Path(source), to)
+        summary = export_to_milvus(database_path(source), to)
     if as_json:
         _print_json(summary.to_dict())
         return

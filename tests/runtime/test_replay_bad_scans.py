@@ -34,7 +34,7 @@ def folder(tmp_path: Path) -> Path:
 
 
 def test_a_corrupt_scan_is_one_error_naming_it(folder: Path, model: Path, tmp_path: Path) -> None:
-    with pytest.raises(ScanFormatError, match=r"000002\.bin: the model gave a non-finite"):
+    with pytest.raises(ScanFormatError, match=r"000002\.bin: the descriptor came out NaN or inf"):
         replay(folder, tmp_path / "map", model=model, plot=False)
 
 
