@@ -19,6 +19,7 @@ from pnpgap_infer.errors import PnpgapError
 __all__ = ["OneLineErrors", "app", "err_console"]
 
 err_console = Console(stderr=True)
+SIGTERM_EXIT_CODE = 128 + 15
 
 
 class OneLineErrors(TyperGroup):
@@ -37,6 +38,13 @@ class OneLineErrors(TyperGroup):
                 f"[bold red]error[/bold red] ({kind}): {escape(str(err))}", soft_wrap=True
             )
             raise typer.Exit(1) from err
+        except KeyboardInterrupt as err:
+            # A job stopped by SIGTERM (a service manager) exits 143 = 128 + 15, as the
+            # signal's default action would; Ctrl-C keeps click's 130. Progress is saved.
+            if err.args == ("SIGTERM",):
+                err_console.print("stopped by SIGTERM; progress saved")
+                raise typer.Exit(SIGTERM_EXIT_CODE) from err
+            raise
 
 
 app = typer.Typer(

@@ -73,3 +73,19 @@ def test_scan_of_random_bytes_is_one_line_naming_the_file(
     assert result.exit_code == 1
     text = "".join(result.output.split())
     assert text.count("error(") == 1 and "random.bin:" in text and "NaNorinf" in text
+
+
+def test_a_job_stopped_by_sigterm_exits_143_and_ctrl_c_130(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import pnpgap_infer.build as build
+
+    scans = _scans(tmp_path / "scans", count=1)
+    for reason, code in ((("SIGTERM",), 143), ((), 130)):
+
+        def stopped(*_args: object, _reason: tuple[str, ...] = reason, **_kwargs: object) -> None:
+            raise KeyboardInterrupt(*_reason)
+
+        monkeypatch.setattr(build, "build_database", stopped)
+        result = runner.invoke(app, ["index", "build", str(scans), "--db", str(tmp_path / "m")])
+        assert result.exit_code == code, result.output
