@@ -49,6 +49,7 @@ class Variant:
     slc: bool = False
     seed: int = 0
     setting: str = "base"  # the setting this variant changes (the table's grouping)
+    epochs: int = EPOCHS
 
 
 VARIANTS: tuple[Variant, ...] = (
@@ -68,6 +69,9 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("rotation-none", ("data.rotation=none",), setting="rotation"),
     Variant("points-4096", ("data.num_points=4096",), setting="points"),
     Variant("points-10000", ("data.num_points=10000",), setting="points"),
+    # 10,000 points cost about 5x per tuple: a shorter run, compared with the others' figures
+    # after the same 10 epochs (their metrics.csv) in the table's short-budget column.
+    Variant("points-10000-10ep", ("data.num_points=10000",), setting="points", epochs=10),
 )
 # What the base recipe sets for each studied setting (the table's "base" row of each group).
 BASE_VALUES = {
@@ -109,7 +113,7 @@ def _train_command(variant: Variant, data: Path, out: Path, cache: Path) -> list
         "--out",
         str(out),
         "--set",
-        f"train.epochs={EPOCHS}",
+        f"train.epochs={variant.epochs}",
         "--set",
         "train.patience=0",
         "--set",
@@ -188,6 +192,18 @@ def _rate(correct: npt.NDArray[np.bool_], mask: npt.NDArray[np.bool_]) -> float:
     return float(correct[mask].mean()) if mask.any() else float("nan")
 
 
+SHORT_EPOCHS = 10  # the short-budget column: validation Recall@1 after this many epochs
+
+
+def _val_recall_after(out: Path, epochs: int) -> float:
+    """The trainer's own validation Recall@1 (mean over the val fields) after ``epochs``."""
+    with (out / "metrics.csv").open(encoding="utf-8") as handle:
+        for row in csv.DictReader(handle):
+            if int(row["epoch"]) == epochs - 1 and row.get("val_recall_at_1"):
+                return float(row["val_recall_at_1"])
+    return float("nan")
+
+
 def _training_seconds(out: Path) -> float:
     with (out / "metrics.csv").open(encoding="utf-8") as handle:
         return float(sum(float(row["seconds"]) for row in csv.DictReader(handle)))
@@ -199,7 +215,7 @@ def run_variant(variant: Variant, data: Path, root: Path, console: Console) -> N
     if (out / RESULT_FILE).is_file():
         return
     out.mkdir(parents=True, exist_ok=True)
-    console.print(f"[bold]{variant.name}[/bold]: training ({EPOCHS} epochs)")
+    console.print(f"[bold]{variant.name}[/bold]: training ({variant.epochs} epochs)")
     started = time.perf_counter()
     with (out / "train.log").open("a", encoding="utf-8") as log:
         subprocess.run(
@@ -213,7 +229,7 @@ def run_variant(variant: Variant, data: Path, root: Path, console: Console) -> N
     fields = score_checkpoint(out / "best.pt", data / "val")
     result = {
         "variant": asdict(variant),
-        "tuples": EPOCHS * 640,
+        "tuples": variant.epochs * 640,
         "training_seconds": _training_seconds(out),
         "fields": [asdict(f) for f in fields],
     }
@@ -244,6 +260,9 @@ def summarise(root: Path) -> list[dict[str, object]]:
                 "headland_recall_at_1": _mean([f["headland_recall_at_1"] for f in fields]),
                 "similarity_auc": _mean([f["similarity_auc"] for f in fields]),
                 "per_field": {f["field"]: f["recall_at_1"] for f in fields},
+                "val_recall_at_1_after_10_epochs": _val_recall_after(
+                    root / variant.name, SHORT_EPOCHS
+                ),
                 "tuples_per_second": result["tuples"] / max(result["training_seconds"], 1e-9),
             }
         )
@@ -258,14 +277,17 @@ def _percent(value: object) -> str:
 def markdown_table(rows: Sequence[dict[str, object]]) -> str:
     """The study table, with the mean and spread of the seeded groups (base, SLC)."""
     lines = [
-        "| run | setting | val R@1 | rows R@1 | headlands R@1 | similarity AUC | tuples/s |",
-        "|---|---|---|---|---|---|---|",
+        "| run | setting | val R@1 | rows R@1 | headlands R@1 | similarity AUC | val R@1 after "
+        "10 epochs | tuples/s |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         lines.append(
             f"| {row['name']} | {row['setting']} | {_percent(row['recall_at_1'])} | "
             f"{_percent(row['row_recall_at_1'])} | {_percent(row['headland_recall_at_1'])} | "
-            f"{float(row['similarity_auc']):.3f} | {float(row['tuples_per_second']):.0f} |"  # type: ignore[arg-type]
+            f"{float(row['similarity_auc']):.3f} | "  # type: ignore[arg-type]
+            f"{_percent(row['val_recall_at_1_after_10_epochs'])} | "
+            f"{float(row['tuples_per_second']):.0f} |"  # type: ignore[arg-type]
         )
     for group in ("base", "slc"):
         members = [r for r in rows if r["setting"] == group]
@@ -280,7 +302,7 @@ def markdown_table(rows: Sequence[dict[str, object]]) -> str:
                     f"{100 * np.mean(v):.1f} ± {100 * np.std(v, ddof=1):.1f}"
                     for v in values.values()
                 )
-                + " | | |"
+                + " | | | |"
             )
     return "\n".join(lines)
 
