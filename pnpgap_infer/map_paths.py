@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .fleet.uri import FleetURIError, is_backend_uri
+
 __all__ = ["DEFAULT_MAP_FILE", "database_path"]
 
 DEFAULT_MAP_FILE = "index.faiss"
@@ -18,8 +20,16 @@ def database_path(db: str | Path) -> Path:
 
     A name without suffix whose ``name.json`` manifest already exists beside it keeps naming
     that map (``--db runs/map`` for ``runs/map.json``), so maps saved that way still open.
+
+    Raises:
+        FleetURIError: ``db`` is a fleet-map URI, which the local-map commands do not write.
     """
     text = str(db)
+    if is_backend_uri(text):
+        raise FleetURIError(
+            f"--db {text}: a fleet-map URI, but this command builds a local map; build it with "
+            f"--db map/ and copy it over with `pnpgap index export-milvus map/ --to {text}`"
+        )
     path = Path(text)
     if path.is_dir() or text.endswith(("/", "\\")):
         return path / DEFAULT_MAP_FILE

@@ -31,9 +31,7 @@ def replay(
         readable=False,
         help="A scan folder, a ROS1 .bag, a ROS2 bag (folder, .db3, .mcap) or an Ouster .pcap.",
     ),
-    db: Path = typer.Option(
-        ..., "--db", readable=False, help="The map to fill (map/ or map/index.faiss)."
-    ),
+    db: str = typer.Option(..., "--db", help="The map to fill (map/ or map/index.faiss)."),
     poses: Path | None = typer.Option(
         None,
         "--poses",

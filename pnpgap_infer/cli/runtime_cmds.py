@@ -73,8 +73,8 @@ def index_build(
     scans: list[str] = typer.Argument(
         ..., help="Scan files, folders, glob patterns ('seq/*.bin') and bags, in order."
     ),
-    db: Path = typer.Option(
-        ..., "--db", readable=False, help="Database to write (index.faiss + index.json)."
+    db: str = typer.Option(
+        ..., "--db", help="Database to write (map/, or map/index.faiss + map/index.json)."
     ),
     model: Path | None = typer.Option(
         None,

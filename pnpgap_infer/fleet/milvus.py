@@ -103,6 +103,9 @@ def _pymilvus() -> Any:
         import pymilvus
     except ImportError as err:
         raise ImportError(_HINT) from err
+    quiet = logging.getLogger("pymilvus")
+    if quiet.level == logging.NOTSET:  # its client-side timestamp notes are not for users
+        quiet.setLevel(logging.ERROR)
     return pymilvus
 
 

@@ -39,6 +39,7 @@ _SCHEMES = ("milvus://", "milvus-lite:")
 _PARAMETERS = ("robot", "session", "sessions", "collection", "timeout")
 # Robot and session names go into Milvus filter expressions, so they keep to a safe alphabet.
 _NAME = re.compile(r"[A-Za-z0-9_.:-]{1,128}")
+_URI_LIKE = re.compile(r"milvus[a-z-]*:", re.IGNORECASE)
 # Milvus collection names: a letter or underscore, then letters, digits, underscores.
 _COLLECTION = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,254}")
 
@@ -73,8 +74,14 @@ class MilvusTarget:
 
 
 def is_backend_uri(value: object) -> bool:
-    """Whether ``value`` is a fleet-map URI rather than a local map path."""
-    return isinstance(value, str) and value.startswith(_SCHEMES)
+    """Whether ``value`` is a fleet-map URI rather than a local map path.
+
+    Anything that starts like one (``milvus:/x``, ``milvus-lite:``) counts, so a misspelt URI
+    gets the parser's error listing the valid forms instead of becoming a local folder.
+    """
+    return isinstance(value, str) and (
+        value.startswith(_SCHEMES) or _URI_LIKE.match(value) is not None
+    )
 
 
 def check_name(value: str, what: str, uri: str) -> str:

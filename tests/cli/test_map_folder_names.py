@@ -89,3 +89,26 @@ def test_a_job_stopped_by_sigterm_exits_143_and_ctrl_c_130(
         monkeypatch.setattr(build, "build_database", stopped)
         result = runner.invoke(app, ["index", "build", str(scans), "--db", str(tmp_path / "m")])
         assert result.exit_code == code, result.output
+
+
+@pytest.mark.parametrize("uri", ["milvus-lite:x.db", "milvus://10.0.0.5:19530/farm"])
+def test_index_build_and_replay_refuse_a_fleet_uri_in_one_line(
+    uri: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    scans = _scans(tmp_path / "scans", count=1)
+    monkeypatch.chdir(tmp_path)
+    for command in (["index", "build"], ["replay"]):
+        result = runner.invoke(app, [*command, str(scans), "--db", uri])
+        assert result.exit_code == 1, result.output
+        text = "".join(result.output.split())
+        assert text.count("error(FleetURIError)") == 1 and f"--db{uri}:" in text
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scans"]  # no stray local map
+
+
+def test_a_misspelt_fleet_uri_is_a_uri_error_not_a_missing_folder(tmp_path: Path) -> None:
+    scans = _scans(tmp_path / "scans", count=1)
+    result = runner.invoke(app, ["query", str(scans / "000000.bin"), "--db", "milvus:/bad"])
+    assert result.exit_code == 1
+    assert "FleetURIError" in result.output and "milvus-lite:PATH.db" in "".join(
+        result.output.split()
+    )

@@ -233,7 +233,8 @@ def expand_sequences(paths: Sequence[str | Path]) -> list[SequenceData]:
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         raise DatasetError(
-            f"sequence names must be unique across {list(paths)}, found {duplicates}"
+            f"sequence names must be unique across {', '.join(str(p) for p in paths)}, "
+            f"found {', '.join(duplicates)} more than once"
         )
     return loaded
 
