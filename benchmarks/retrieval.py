@@ -96,7 +96,11 @@ PRESETS: dict[str, RetrievalPreset] = {
         synth_revisits=3,
         synth_scans_per_meter=1.0,
         synth_azimuth_steps=900,
-        model_hparams=(("overlap_transformer", (("width", 450),)),),
+        # The authors' compared OverlapTransformer reads a 3-channel BEV image (256 x 256 in
+        # their factory); half the side keeps it to tens of minutes on a CPU.
+        model_hparams=(
+            ("overlap_transformer", (("projection", "bev"), ("height", 128), ("width", 128))),
+        ),
     ),
     # The paper's settings (GPU).
     "paper": RetrievalPreset(
@@ -106,6 +110,7 @@ PRESETS: dict[str, RetrievalPreset] = {
         synth_revisits=3,
         synth_scans_per_meter=2.0,
         synth_azimuth_steps=1800,
+        model_hparams=(("overlap_transformer", (("projection", "bev"),)),),  # 3 x 256 x 256
     ),
 }
 

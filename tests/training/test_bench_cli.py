@@ -136,3 +136,14 @@ def test_bench_retrieval_baselines_without_training(tmp_path: Path, make_tiny_on
 
     bad = runner.invoke(app, [*args[:7], "--baselines", "nope"])
     assert bad.exit_code == 2 and "nope" in bad.output
+
+
+def test_retrieval_presets_compare_the_authors_bev_overlap_transformer() -> None:
+    from benchmarks.retrieval import PRESETS
+
+    for name in ("cpu-small", "paper"):
+        hparams = dict(dict(PRESETS[name].model_hparams)["overlap_transformer"])
+        assert hparams["projection"] == "bev", name
+    assert dict(dict(PRESETS["paper"].model_hparams)["overlap_transformer"]) == {
+        "projection": "bev"
+    }
