@@ -13,7 +13,13 @@ from ._index_files import is_database_manifest
 from .errors import ScanFormatError
 from .index import PlaceDatabase, manifest_path_for, map_model_file
 from .io import READERS, inspect_bag, is_bag, pointcloud_topics, read_scan
-from .io.ouster import count_pcap_frames, is_pcap, pcap_metadata, pcap_records
+from .io.ouster import (
+    PcapMetadataRefused,
+    count_pcap_frames,
+    is_pcap,
+    pcap_metadata,
+    pcap_records,
+)
 from .se3 import has_orientation
 
 __all__ = ["describe_file", "file_kind"]
@@ -139,6 +145,10 @@ def _pcap_facts(path: Path, metadata: str | Path | None) -> dict[str, Any]:
     except ImportError as err:
         facts["frames"] = None
         facts["frames_note"] = str(err)
+    except PcapMetadataRefused as err:
+        # info still shows what the metadata says; replay and query fail on this same line.
+        facts["frames"] = None
+        facts["frames_note"] = f"ouster-sdk cannot read the frames: {err}"
     return facts
 
 

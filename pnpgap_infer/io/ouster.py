@@ -28,6 +28,7 @@ from ._common import MAX_SCAN_BYTES, MAX_SCAN_POINTS
 __all__ = [
     "PCAP_SUFFIXES",
     "OusterFrame",
+    "PcapMetadataRefused",
     "count_pcap_frames",
     "is_pcap",
     "iter_pcap_frames",
@@ -180,6 +181,10 @@ def _sdk() -> tuple[Any, Any]:
     return pcap, core
 
 
+class PcapMetadataRefused(ScanFormatError):
+    """ouster-sdk will not open the pcap with this metadata (its findings are in the message)."""
+
+
 def _open(path: Path, meta: Path) -> Any:
     pcap, _ = _sdk()
     source_type = getattr(pcap, "PcapFrameSetSource", None) or pcap.PcapScanSource
@@ -187,7 +192,7 @@ def _open(path: Path, meta: Path) -> Any:
         return source_type(str(path), meta=[str(meta)])
     except (RuntimeError, ValueError, OSError, KeyError) as err:
         reason = " ".join(str(err).split())  # the SDK lists its findings on several lines
-        raise ScanFormatError(
+        raise PcapMetadataRefused(
             f"{path}: cannot open the pcap with metadata {meta} ({type(err).__name__}: {reason})"
         ) from err
 

@@ -127,6 +127,10 @@ def test_info_describes_an_ouster_pcap_from_its_metadata(tmp_path: Path) -> None
         assert "'.[ouster]'" in facts["frames_note"]
         code, out = invoke("info", str(pcap))
         assert code == 0 and "'.[ouster]'" in out and "2048 x 64" in out
+    else:
+        # ouster-sdk refuses this metadata (no beam intrinsics): info still shows what it says.
+        assert facts["frames"] is None
+        assert "ouster-sdk cannot read the frames" in facts["frames_note"]
 
 
 def test_info_on_a_pcap_without_metadata_or_not_a_pcap_is_one_line(tmp_path: Path) -> None:
