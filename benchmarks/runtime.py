@@ -252,6 +252,20 @@ def _export_pgap(model: Any, folder: Path, num_points: int) -> Path:
     )
 
 
+def threads_used(
+    session: Any, runtime: Any, workers: int, before: int | None, after: int | None
+) -> dict[str, Any]:
+    """The threads a timed onnxruntime session really runs with (read back, not assumed)."""
+    options = session.get_session_options()
+    return {
+        "intra_op_threads": int(options.intra_op_num_threads),
+        "inter_op_threads": int(options.inter_op_num_threads),
+        "pool_threads_started": (after - before) if before is not None and after else None,
+        "workers": workers,
+        "point_chunks": runtime.chunk_points,
+    }
+
+
 def _time_onnx(
     model_path: Path, batch: npt.NDArray[np.float32], config: RuntimeConfig, workers: int
 ) -> tuple[Timing, dict[str, Any]]:
@@ -268,14 +282,7 @@ def _time_onnx(
     runtime = DescriptorModel.from_files(model_path, threads=threads, workers=workers)
     after = _os_threads()
     session = getattr(runtime, "_session")  # noqa: B009  (a benchmark reads the live session)
-    options = session.get_session_options()
-    used = {
-        "intra_op_threads": int(options.intra_op_num_threads),
-        "inter_op_threads": int(options.inter_op_num_threads),
-        "pool_threads_started": (after - before) if before is not None and after else None,
-        "workers": workers,
-        "point_chunks": runtime.chunk_points,
-    }
+    used = threads_used(session, runtime, workers, before, after)
     warmup = effective_warmup(config)
     timing = time_call(lambda: runtime.embed(batch), repeats=config.repeats, warmup=warmup)
     return timing, used

@@ -220,7 +220,7 @@ def load_variant(
     from pnpgap_infer.point_sums import PointSumsSpec
     from pnpgap_infer.runtime import DescriptorModel, build_session
 
-    from .runtime import _os_threads
+    from .runtime import _os_threads, threads_used
 
     providers = ["CPUExecutionProvider"]
     before = _os_threads()
@@ -242,12 +242,5 @@ def load_variant(
         sums_session=sums_session,
         sums_spec=spec,
     )
-    options = session.get_session_options()
-    used = {
-        "intra_op_threads": int(options.intra_op_num_threads),
-        "inter_op_threads": int(options.inter_op_num_threads),
-        "pool_threads_started": (after - before) if before is not None and after else None,
-        "workers": workers,
-        "point_chunks": runtime.chunk_points,
-    }
+    used = threads_used(session, runtime, workers, before, after)
     return runtime, used

@@ -32,8 +32,12 @@ __all__ = [
 UNIT_NORM_TOLERANCE = 1e-3  # fp16 models give norms within ~1e-4; anything further is a bug
 
 
-def check_descriptors(descriptors: npt.ArrayLike, dim: int) -> npt.NDArray[np.float32]:
+def check_descriptors(
+    descriptors: npt.ArrayLike, dim: int, *, owner: str = "this database"
+) -> npt.NDArray[np.float32]:
     """Validate descriptors: (M, D) or (D,), finite, unit norm. Returns (M, D) float32.
+
+    ``owner`` names the place database in the shape error (a fleet map gives its URI).
 
     Raises:
         ModelContractError: wrong shape/dimension, non-finite values or norm far from 1.
@@ -45,8 +49,8 @@ def check_descriptors(descriptors: npt.ArrayLike, dim: int) -> npt.NDArray[np.fl
         array = array[np.newaxis]
     if array.ndim != 2 or array.shape[1] != dim:
         raise ModelContractError(
-            f"descriptors must have shape (M, {dim}) or ({dim},) for this "
-            f"database, got {np.asarray(descriptors).shape}"
+            f"descriptors must have shape (M, {dim}) or ({dim},) for {owner}, "
+            f"got {np.asarray(descriptors).shape}"
         )
     vectors = np.ascontiguousarray(array, dtype=np.float32)
     if not np.isfinite(vectors).all():

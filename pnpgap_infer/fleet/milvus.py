@@ -51,11 +51,11 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from .._index_metadata import pose_columns
+from .._index_checks import check_descriptors, segment_column
+from .._index_metadata import NO_SEGMENT, pose_columns
 from ..contract import DESCRIPTOR_DIM
-from ..errors import ConcurrentWriteError, IndexMismatchError, ModelContractError, PnpgapError
+from ..errors import ConcurrentWriteError, IndexMismatchError, PnpgapError
 from ..hints import needs
-from ..index import UNIT_NORM_TOLERANCE
 from ..match import Match
 from ..se3 import position_quaternion_to_matrix
 from ..verify.scan_context import normalize_columns
@@ -344,7 +344,7 @@ class MilvusPlaceDatabase:
             FleetConnectionError: the server kept failing after retries (nothing is lost:
                 send the same batch again).
         """
-        vectors = self._check_descriptors(descriptors)
+        vectors = check_descriptors(descriptors, self._dim, owner=self.uri)
         count = len(vectors)
         positions, orientations = pose_columns(poses, count)
         stamps = _column(timestamps, count, "timestamps")
@@ -413,7 +413,7 @@ class MilvusPlaceDatabase:
                 "session": session,
                 "seq": int(seqs[i]),
                 "stamp": _nullable(stamps[i]),
-                "segment": None if segments[i] == _NO_SEGMENT else int(segments[i]),
+                "segment": None if segments[i] == NO_SEGMENT else int(segments[i]),
             }
             known = bool(np.isfinite(positions[i]).all())
             for axis, name in enumerate("xyz"):
@@ -540,7 +540,7 @@ class MilvusPlaceDatabase:
             ModelContractError: bad descriptor. ValueError: bad arguments.
             FleetConnectionError: the server kept failing.
         """
-        query = self._check_descriptors(descriptor)
+        query = check_descriptors(descriptor, self._dim, owner=self.uri)
         if query.shape[0] != 1:
             raise ValueError(f"search takes one descriptor, got {query.shape[0]}")
         if not 1 <= k <= _MAX_LIMIT:
@@ -781,33 +781,6 @@ class MilvusPlaceDatabase:
             )
         return self._verification
 
-    def _check_descriptors(self, descriptors: npt.ArrayLike) -> npt.NDArray[np.float32]:
-        """(M, D) finite unit float32 rows, as the local database demands."""
-        array = np.asarray(descriptors)
-        if array.dtype.kind not in "fiu":
-            raise ModelContractError(f"descriptors must be real numbers, got dtype {array.dtype}")
-        if array.ndim == 1:
-            array = array[np.newaxis]
-        if array.ndim != 2 or array.shape[1] != self._dim:
-            raise ModelContractError(
-                f"descriptors must have shape (M, {self._dim}) or ({self._dim},) for "
-                f"{self.uri}, got {np.asarray(descriptors).shape}"
-            )
-        vectors = np.ascontiguousarray(array, dtype=np.float32)
-        if not np.isfinite(vectors).all():
-            raise ModelContractError("descriptors contain NaN or inf")
-        norms = np.linalg.norm(vectors, axis=1)
-        bad = np.flatnonzero(np.abs(norms - 1.0) > UNIT_NORM_TOLERANCE)
-        if bad.size:
-            raise ModelContractError(
-                f"descriptors must have unit L2 norm (within {UNIT_NORM_TOLERANCE}); row "
-                f"{int(bad[0])} has norm {float(norms[bad[0]]):.6f}"
-            )
-        return vectors
-
-
-_NO_SEGMENT = int(np.iinfo(np.int32).min)
-
 
 def _connect(target: MilvusTarget) -> Any:
     """A MilvusClient for the target, or one line naming the URI on failure."""
@@ -977,12 +950,7 @@ def _column(values: npt.ArrayLike | None, count: int, name: str) -> npt.NDArray[
 
 
 def _segments(values: npt.ArrayLike | None, count: int) -> npt.NDArray[np.int64]:
-    if values is None:
-        return np.full(count, _NO_SEGMENT, dtype=np.int64)
-    array = np.asarray(values).reshape(-1)
-    if array.shape != (count,) or array.dtype.kind not in "iu":
-        raise ValueError(f"segments must be {count} integers, got {array!r}")
-    return array.astype(np.int64)
+    return segment_column(values, count).astype(np.int64)
 
 
 def _nullable(value: float) -> float | None:

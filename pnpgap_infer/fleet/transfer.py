@@ -19,6 +19,7 @@ import numpy.typing as npt
 
 from ..errors import IndexMismatchError
 from ..index import PlaceDatabase, manifest_path_for, map_model_file, read_manifest
+from ..map_paths import database_path
 from ..verify.store import PlaceSignature
 from .milvus import MilvusPlaceDatabase
 from .uri import MilvusTarget, parse_backend_uri
@@ -41,11 +42,6 @@ class TransferSummary:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (``--json``)."""
         return {"source": self.source, "target": self.target, "count": self.count}
-
-
-def _map_path(path: str | Path) -> Path:
-    folder = Path(path)
-    return folder / "index.faiss" if folder.is_dir() else folder
 
 
 def _descriptors(manifest_path: Path, count: int) -> npt.NDArray[np.float32]:
@@ -72,7 +68,7 @@ def export_to_milvus(map_path: str | Path, uri: str | MilvusTarget) -> TransferS
         IndexMismatchError: the map is damaged, or the collection belongs to another model.
         FleetConnectionError: the server cannot be reached.
     """
-    path = _map_path(map_path)
+    path = database_path(map_path)
     manifest_path = manifest_path_for(path)
     local = PlaceDatabase.load(path)
     count = len(local)
@@ -173,9 +169,7 @@ def export_from_milvus(
             _add_entities(local, remote, entities[start : start + _CHUNK])
     finally:
         remote.close()
-    path = _map_path(map_path)
-    if Path(map_path).suffix == "" and not Path(map_path).exists():
-        path = Path(map_path) / "index.faiss"
+    path = database_path(map_path)
     manifest = local.save(path, replace=replace)
     logger.info("exported %d places from %s to %s", len(local), target.uri, manifest)
     return TransferSummary(target.uri, str(manifest), len(local))
