@@ -592,6 +592,24 @@ def _check_resume_order(state: dict[str, Any], seed: int, world: int, path: Path
         )
 
 
+def _init_descriptor(model: PlaceModel, path: Path, kind: str) -> None:
+    """Start from another run's descriptor weights (fine-tuning on new fields).
+
+    Raises:
+        ConfigError: the checkpoint holds another network or other hyper-parameters.
+        ModelFileError: missing or unreadable checkpoint.
+    """
+    loaded = load_checkpoint(path)
+    built = _plain(getattr(model.descriptor, "hparams")())  # noqa: B009
+    if loaded.model_kind != kind or _plain(loaded.model_hparams) != built:
+        raise ConfigError(
+            f"train.init_from: {path} holds {loaded.model_kind} {loaded.model_hparams}, "
+            f"expected {kind} {built}"
+        )
+    model.descriptor.load_state_dict(loaded.model.descriptor.state_dict())
+    logger.info("descriptor initialised from %s (epoch %d)", path, loaded.epoch)
+
+
 def train(config: ExperimentConfig, *, resume: bool = False) -> TrainResult:
     """Train a descriptor network (+ SLC head) as configured; returns the checkpoints written.
 
@@ -682,6 +700,8 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
     optimizer = build_optimizer(model, config)
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
+    if tc.init_from and not resume:
+        _init_descriptor(model, Path(tc.init_from), mc.kind)
     start_epoch, history = 0, []
     already_stopped = False
     best_recall: float | None = None

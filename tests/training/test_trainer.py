@@ -90,3 +90,34 @@ def test_validation_must_not_be_the_test_sequence(
 def test_no_training_data_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="--data"):
         train(load_config(preset="ci-tiny", overrides=[f"train.out_dir={tmp_path}"]))
+
+
+def test_init_from_starts_with_that_runs_descriptor(
+    tiny_sequences: dict[str, Path], tmp_path: Path
+) -> None:
+    first = train(_config(tiny_sequences, tmp_path / "a", "train.epochs=1", "model.slc=false"))
+    source = dict(load_checkpoint(first.last_checkpoint).model.descriptor.named_parameters())
+    # lr near zero: the fine-tuned run's weights stay those it started from (BatchNorm's running
+    # statistics move on, so only parameters are compared).
+    tuned = train(
+        _config(
+            tiny_sequences,
+            tmp_path / "b",
+            "train.epochs=1",
+            "train.lr=1e-30",
+            "train.weight_decay=0",
+            f"train.init_from={first.last_checkpoint}",
+        )
+    )
+    assert tuned.initial_val_recall_at_1 == pytest.approx(first.history[0]["val_recall_at_1"])
+    weights = dict(load_checkpoint(tuned.last_checkpoint).model.descriptor.named_parameters())
+    for name, tensor in source.items():
+        torch.testing.assert_close(weights[name], tensor, rtol=0, atol=1e-6, msg=name)
+    other = _config(
+        tiny_sequences,
+        tmp_path / "c",
+        "model.local_dim=8",
+        f"train.init_from={first.last_checkpoint}",
+    )
+    with pytest.raises(ConfigError, match="init_from"):
+        train(other)
