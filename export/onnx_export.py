@@ -19,6 +19,7 @@ evaluates in cache-sized runs of points; its parity with the one-shot graph is c
 from __future__ import annotations
 
 import copy
+import dataclasses
 import logging
 import warnings
 from collections.abc import Sequence
@@ -315,7 +316,11 @@ def export_descriptor(
 
 
 def export_checkpoint(
-    ckpt_path: str | Path, out_path: str | Path | None = None, *, precision: str = "fp32"
+    ckpt_path: str | Path,
+    out_path: str | Path | None = None,
+    *,
+    precision: str = "fp32",
+    num_points: int | None = None,
 ) -> Path:
     """Export a pnpgap or authors' checkpoint's descriptor network (SLC head stripped).
 
@@ -323,6 +328,9 @@ def export_checkpoint(
         ckpt_path: checkpoint file (``training.checkpoint`` format or the authors' layout).
         out_path: the ``.onnx`` to write; default ``<ckpt stem>.onnx`` beside the checkpoint.
         precision: see :func:`export_descriptor`.
+        num_points: points per scan at inference when not the training count (the network
+            pools over points, so it runs at any count; more points cost time and usually add
+            recall).
 
     Returns:
         The written ``.onnx`` path (its sidecar is beside it).
@@ -336,10 +344,15 @@ def export_checkpoint(
     ckpt_path = Path(ckpt_path)
     loaded = load_checkpoint(ckpt_path)
     target = Path(out_path) if out_path is not None else ckpt_path.with_suffix(".onnx")
+    preprocess = loaded.preprocess
+    extra: dict[str, Any] = {}
+    if num_points is not None and num_points != preprocess.num_points:
+        extra["training_num_points"] = preprocess.num_points
+        preprocess = dataclasses.replace(preprocess, num_points=num_points)
     return export_descriptor(
         loaded.model.descriptor,
         target,
-        preprocess=loaded.preprocess,
+        preprocess=preprocess,
         model_kind=loaded.model_kind,
         slc_trained=loaded.slc,
         checkpoint_sha256=loaded.sha256,
@@ -348,5 +361,6 @@ def export_checkpoint(
             "model_hparams": loaded.model_hparams,
             "checkpoint_source": loaded.source,
             "checkpoint_epoch": loaded.epoch,
+            **extra,
         },
     )

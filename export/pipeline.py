@@ -178,6 +178,7 @@ def export_model(
     calibration: str | Path | None = None,
     calibrate_on_held_out: bool = False,
     show_progress: bool = False,
+    num_points: int | None = None,
 ) -> ExportResult:
     """Export a checkpoint's descriptor network; with int8, also quantise and check recall.
 
@@ -190,6 +191,7 @@ def export_model(
             checkpoint's first training sequence found here).
         calibrate_on_held_out: int8 only: allow ``calibration`` to be ``held_out`` itself.
         show_progress: progress bars during the int8 recall check.
+        num_points: points per scan at inference (default: the training count).
 
     Raises:
         ValueError: see :func:`check_export_request`.
@@ -210,7 +212,7 @@ def export_model(
             _check_reference_path(fp32_path, checkpoint)
         if calib is None and not calibrate_on_held_out:
             calib = _training_calibration(checkpoint)
-    written = export_checkpoint(checkpoint, fp32_path)
+    written = export_checkpoint(checkpoint, fp32_path, num_points=num_points)
     fp32_parity = read_model_meta(written).parity_max_abs_error
     report = None
     if int8_path is not None and held is not None:

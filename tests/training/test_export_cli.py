@@ -109,3 +109,33 @@ def test_int8_export_reports_recall(checkpoint: Path, tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     assert out.is_file() and (tmp_path / "deploy" / "model.onnx").is_file()
     assert "Recall@1" in result.output and "int8" in result.output
+
+
+def test_num_points_sets_the_inference_point_count(checkpoint: Path, tmp_path: Path) -> None:
+    import numpy as np
+
+    from pnpgap_infer.meta import read_model_meta
+    from pnpgap_infer.preprocess import preprocess_scan
+    from pnpgap_infer.runtime import DescriptorModel
+
+    trained = read_model_meta(runner_export(checkpoint, tmp_path / "a.onnx")).num_points
+    out = runner_export(checkpoint, tmp_path / "b.onnx", "--num-points", str(trained * 3))
+    meta = read_model_meta(out)
+    assert meta.num_points == trained * 3
+    assert meta.extra["training_num_points"] == trained
+    model = DescriptorModel.from_files(out)
+    assert model.num_points == trained * 3
+    scan = np.random.default_rng(0).uniform(-20, 20, (5000, 3)).astype(np.float32)
+    points = preprocess_scan(scan, model.preprocess)
+    assert points.shape == (trained * 3, 3)
+    descriptor = model.embed(points[None])[0]
+    assert np.isfinite(descriptor).all()
+    assert np.linalg.norm(descriptor) == pytest.approx(1.0, abs=1e-5)
+    result = runner.invoke(app, ["export", str(checkpoint), "--num-points", "0"])
+    assert result.exit_code == 2 and "--num-points" in result.output
+
+
+def runner_export(checkpoint: Path, out: Path, *extra: str) -> Path:
+    result = runner.invoke(app, ["export", str(checkpoint), "-o", str(out), *extra])
+    assert result.exit_code == 0, result.output
+    return out

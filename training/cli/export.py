@@ -65,6 +65,14 @@ def export_command(
         "--calibrate-on-held-out",
         help="int8 only: allow calibrating on the held-out sequence itself (optimistic check).",
     ),
+    num_points: int | None = typer.Option(
+        None,
+        "--num-points",
+        min=1,
+        max=1_000_000,
+        help="Points per scan at inference (default: the training count; the network pools "
+        "over points, so it runs at any count).",
+    ),
 ) -> None:
     """Export the descriptor network of a checkpoint to ONNX, check parity, write the sidecar.
 
@@ -81,6 +89,8 @@ def export_command(
         pnpgap export best.pt -o model.int8.onnx --precision int8 --held-out data/SJ23
 
         pnpgap export best.pt -o model.onnx --precision auto --held-out data/SJ23
+
+        pnpgap export best.pt -o model.onnx --num-points 10000
     """
     from pnpgap.export.pipeline import check_export_request
     from rich.console import Console
@@ -101,6 +111,7 @@ def export_command(
             held_out=held_out,
             calibration=calibration,
             calibrate_on_held_out=calibrate_on_held_out,
+            num_points=num_points,
         )
     except ValueError as err:
         raise typer.BadParameter(str(err)) from err
