@@ -169,3 +169,23 @@ def test_untrained_baseline_is_an_exported_random_network(
     assert report.sources["untrained network"].startswith("baseline")
     item = report.results["untrained network"]["val_seq"]
     assert item.result.num_counted > 0 and np.isfinite(item.top1.scores).all()
+
+
+def test_untrained_baseline_takes_the_models_point_count(
+    tiny_sequences: dict[str, Path], tiny_checkpoint: Path, tmp_path: Path
+) -> None:
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from pnpgap.export.pipeline import export_model
+    from pnpgap.training.evaluation.baselines_eval import evaluate_models_and_baselines
+    from pnpgap.training.evaluation.orchestration import ProtocolSettings
+
+    model = export_model(tiny_checkpoint, tmp_path / "m.onnx", num_points=700).model_path
+    evaluate_models_and_baselines(
+        [tiny_sequences["val"]],
+        [model],
+        ["untrained"],
+        settings=ProtocolSettings(window_frames=20),
+        untrained_dir=tmp_path / "untrained",
+    )
+    assert [p.name for p in (tmp_path / "untrained").glob("*.json")] == ["untrained_s0_700.json"]

@@ -294,6 +294,16 @@ class MethodsReport:
         return written
 
 
+def _first_onnx_points(models: Sequence[str | Path], default: int = 2048) -> int:
+    """Points per scan of the first exported model (its sidecar), else ``default``."""
+    from pnpgap_infer.meta import read_model_meta
+
+    for model in models:
+        if Path(model).suffix == ".onnx":
+            return read_model_meta(model).num_points
+    return default
+
+
 def evaluate_models_and_baselines(
     sequences: Sequence[str | Path | SequenceData],
     models: Sequence[str | Path],
@@ -310,7 +320,9 @@ def evaluate_models_and_baselines(
     Model-based baselines (``rerank``, ``pipeline``) use the first model; ``pipeline`` needs
     it to be ``.onnx`` (the runtime loads ONNX only); with no model they use the shipped one.
     ``untrained`` exports a random-init network (needs torch) into ``untrained_dir`` (default:
-    a new temporary folder) and scores it like a model.
+    a new temporary folder) and scores it like a model, at the first ``.onnx`` model's point
+    count (2,048 without one): more points help even random weights, so the comparison is fair
+    only at the same input.
 
     Raises:
         ValueError: an unknown baseline name (the valid ones are listed).
@@ -347,8 +359,13 @@ def evaluate_models_and_baselines(
         )
 
         folder = Path(untrained_dir or tempfile.mkdtemp(prefix="pnpgap-untrained-"))
+        points = _first_onnx_points(models)
         untrained = [
-            load_embedder(write_untrained_model(folder), name=UNTRAINED_NAME, threads=threads)
+            load_embedder(
+                write_untrained_model(folder, num_points=points),
+                name=UNTRAINED_NAME,
+                threads=threads,
+            )
         ]
         baselines = [b for b in baselines if b != "untrained"]
     first_model = Path(models[0]) if models else None
