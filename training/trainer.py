@@ -595,11 +595,16 @@ def _check_resume_order(state: dict[str, Any], seed: int, world: int, path: Path
 def _init_descriptor(model: PlaceModel, path: Path, kind: str) -> None:
     """Start from another run's descriptor weights (fine-tuning on new fields).
 
+    ``path`` is a checkpoint, an ``.onnx`` written by ``pnpgap export`` (rebuilt by
+    :mod:`.onnx_import`), or the word ``default``: the shipped model.
+
     Raises:
         ConfigError: the checkpoint holds another network or other hyper-parameters.
-        ModelFileError: missing or unreadable checkpoint.
+        ModelFileError: missing or unreadable checkpoint, or an ONNX file pnpgap did not export.
     """
-    loaded = load_checkpoint(path)
+    from .onnx_import import load_descriptor_source
+
+    loaded = load_descriptor_source(path)
     built = _plain(getattr(model.descriptor, "hparams")())  # noqa: B009
     if loaded.model_kind != kind or _plain(loaded.model_hparams) != built:
         raise ConfigError(
