@@ -8,6 +8,7 @@ interpreter started outside the checkout imports from there.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -76,6 +77,19 @@ def test_wheel_installs_no_generic_names(installed_wheel: Path, tmp_path: Path) 
     )
     done = _run_installed(installed_wheel, tmp_path, code)
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_wheel_ships_every_model_file_and_the_graphs_the_sidecars_name(
+    installed_wheel: Path,
+) -> None:
+    shipped = installed_wheel / "pnpgap_infer" / "assets"
+    for path in sorted((ROOT / "pnpgap_infer" / "assets").iterdir()):
+        if path.is_file():
+            assert (shipped / path.name).read_bytes() == path.read_bytes(), path.name
+    for sidecar in shipped.glob("*.json"):
+        sums = json.loads(sidecar.read_text(encoding="utf-8"))["extra"].get("point_sums")
+        if sums is not None:
+            assert (shipped / sums["file"]).is_file(), sidecar.name
 
 
 @pytest.mark.slow
