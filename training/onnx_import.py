@@ -249,14 +249,15 @@ def _layer_statistics(
 
 
 def synthetic_calibration(preprocess: PreprocessConfig) -> npt.NDArray[np.float32]:
-    """Preprocessed scans of a small synthetic orchard (deterministic, about 2 s), the kind of
-    field the shipped model was trained on: the default BatchNorm calibration."""
+    """Preprocessed scans of a small synthetic orchard (deterministic, VLP-32C at full
+    resolution, about 2 s), the kind of field the shipped model was trained on: the default
+    BatchNorm calibration."""
     from pnpgap_infer.preprocess import preprocess_scan
 
     from .synth.generate import SynthConfig, plan_field
     from .synth.lidar import simulate_scan
 
-    setup = plan_field(SynthConfig(preset="orchard", seed=0, rows=2, revisits=1, azimuth_steps=450))
+    setup = plan_field(SynthConfig(preset="orchard", seed=0, rows=2, revisits=1))
     picks = np.linspace(0, len(setup.trajectory) - 1, _CALIBRATION_SCANS).round().astype(int)
     scans = []
     for index in picks:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -85,15 +86,15 @@ def test_train_mode_starts_near_the_shipped_model(imported_default: object) -> N
     """BatchNorm normalises with each batch's statistics in training; the rebuilt BatchNorm
     gives back the folded layer's output there too. An identity BatchNorm (mean 0, variance 1)
     has the same eval descriptors but re-standardises every feature in train mode."""
-    descriptor = imported_default.model.descriptor
+    # A copy: a train-mode pass moves BatchNorm's running statistics.
+    descriptor = copy.deepcopy(imported_default.model.descriptor)
     scans = torch.from_numpy(_orchard_scans(5, 16, imported_default.preprocess))
     with torch.no_grad():
         evaluated = descriptor.eval()(scans)
         trained = descriptor.train()(scans)
-        descriptor.eval()
     calibrated = float((evaluated * trained).sum(dim=1).mean())
     identity = PGAPNet(**imported_default.model_hparams)
-    identity.load_state_dict(descriptor.state_dict())
+    identity.load_state_dict(imported_default.model.descriptor.state_dict())
     for norm in identity.modules():
         if isinstance(norm, torch.nn.BatchNorm1d):
             norm.running_mean.zero_()
