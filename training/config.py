@@ -234,8 +234,9 @@ class TrainConfig:
     # A validation sequence that is also a training sequence is an error unless this is set
     # (its val Recall@1 would then be optimistic).
     allow_val_in_train: bool = False
-    # Fine-tuning: a checkpoint whose descriptor weights start the run (same network and
-    # hyper-parameters; the SLC head and the optimiser start fresh). Ignored by --resume, whose
+    # Fine-tuning: a checkpoint, an .onnx written by `pnpgap export`, or "default" (the shipped
+    # model), whose descriptor weights start the run (same network and hyper-parameters; the SLC
+    # head and the optimiser start fresh). Ignored by --resume, whose
     # last.pt already holds the fine-tuned weights.
     init_from: str | None = None
     eval_before_training: bool = True  # record the untrained network's val Recall@1

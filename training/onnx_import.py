@@ -428,16 +428,16 @@ def add_point_sums(source: str | Path) -> Path:
             f"{path}: aggregator {imported.model_hparams['aggregator']!r} has no point sums "
             "(only gap+pfi, gap and pfi are sums over points)"
         )
-    convs = [m for m in module.mlp if isinstance(m, nn.Conv2d)]  # type: ignore[union-attr]
+    convs = [m for m in module.mlp if isinstance(m, nn.Conv2d)]
     graph_weights = _conv_stack(_initializers(path, _load_graph(path)))
     with torch.no_grad():
         for conv, (weight, bias) in zip(convs, graph_weights, strict=True):
             conv.weight.copy_(_tensor(weight))
             conv.bias.copy_(_tensor(bias))  # type: ignore[union-attr]
     spec = export_point_sums(
-        module.mlp,  # type: ignore[arg-type]
+        module.mlp,
         aggregator,
-        module.fc,  # type: ignore[arg-type]
+        module.fc,
         path,
         num_points=meta.num_points,
         opset=meta.opset,
