@@ -416,7 +416,35 @@ def _methods_payload(methods: Any) -> dict[str, Any]:
 
     payload: dict[str, Any] = methods_summary(methods.results, include_curve=True)
     payload["sources"] = dict(methods.sources)
+    payload["revisit_direction"] = _direction_payload(methods)
     return payload
+
+
+def _direction_payload(methods: Any) -> dict[str, dict[str, dict[str, float | int]]]:
+    """Per method and sequence with known headings: R@1 split by revisit direction."""
+    from pnpgap.training.evaluation.baselines_eval import _window
+
+    from .revisit_direction import direction_split, sequence_headings
+
+    settings = methods.settings
+    out: dict[str, dict[str, dict[str, float | int]]] = {}
+    for sequence in methods.sequences:
+        headings = sequence_headings(sequence)
+        if headings is None:
+            continue
+        for name, per_seq in methods.results.items():
+            result = per_seq[sequence.name].result
+            out.setdefault(name, {})[sequence.name] = direction_split(
+                result.query_indices,
+                result.top1_is_true,
+                sequence.positions,
+                sequence.segments,
+                headings,
+                window_frames=_window(sequence, settings.window_frames),
+                radius_m=settings.radius_m,
+                use_segments=settings.use_segments,
+            )
+    return out
 
 
 def _method_plots(methods: Any, folder: Path) -> list[Path]:
@@ -474,6 +502,37 @@ def methods_tables(result: dict[str, Any]) -> list[Table]:
                 "F1max and R@xx%P: precision-recall over every scan (accepted top-1 answers "
                 "of scans without a revisit are false positives). ms/query: one scan described "
                 "and searched on this machine."
+            ),
+        ),
+        *_direction_tables(payload.get("revisit_direction") or {}, result["methods_order"]),
+    ]
+
+
+def _direction_tables(
+    payload: dict[str, dict[str, dict[str, Any]]], order: Sequence[str]
+) -> list[Table]:
+    """R@1 of same-direction and opposite-only revisits, for sequences with known headings."""
+    names = [n for n in order if n in payload]
+    if not names:
+        return []
+    seqs = list(payload[names[0]])
+
+    def cell(split: dict[str, Any]) -> str:
+        return (
+            f"{_pct(split['recall_at_1_same'])} ({split['num_same']}) / "
+            f"{_pct(split['recall_at_1_opposite'])} ({split['num_opposite']})"
+        )
+
+    return [
+        Table(
+            title="R@1 by revisit direction: same direction / opposite only (queries)",
+            columns=("method", *(f"R@1 % {s}" for s in seqs)),
+            rows=tuple((n, *(cell(payload[n][s]) for s in seqs)) for n in names),
+            note=(
+                "Same direction: the query has a true revisit whose sensor heading is within "
+                "90 degrees of its own; opposite only: all its true revisits face the other "
+                "way (a forward-looking sensor shares no view with them). Headings from the "
+                "synthetic generator; sequences without them are left out."
             ),
         )
     ]

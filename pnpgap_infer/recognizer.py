@@ -45,7 +45,12 @@ from .preprocess import preprocess_scan
 from .runtime import DescriptorModel
 from .se3 import pose_parts
 from .verify.registration import register_scans
-from .verify.scan_context import normalize_columns, scan_context_distances
+from .verify.scan_context import (
+    STAGE2_MIN_SHARED_COVERAGE,
+    azimuth_coverage,
+    normalize_columns,
+    scan_context_distances,
+)
 from .verify.score import ScoreCalibration, calibration_of
 from .verify.store import PlaceSignature, VerificationSpec, make_signature, voxel_downsample
 
@@ -502,12 +507,16 @@ class PlaceRecognizer:
             raise RuntimeError(f"{source}: no stage-2 signature although the database keeps them")
         contexts, present = self._database.stage2_contexts(rows)
         distances, yaws = scan_context_distances(
-            normalize_columns(signature.context), contexts, normalized=True
+            normalize_columns(signature.context),
+            contexts,
+            normalized=True,
+            min_shared_coverage=STAGE2_MIN_SHARED_COVERAGE,
         )
         sims = similarities.astype(np.float64)
         calibration = self.score_calibration
         # Places without a signature keep their stage-1 score; they rank by it.
-        scores = np.where(present, calibration.stage2(sims, distances), 0.0)
+        coverage = azimuth_coverage(signature.context)
+        scores = np.where(present, calibration.stage2(sims, distances, coverage=coverage), 0.0)
         missing = np.flatnonzero(~present)
         for i in missing:
             scores[i] = calibration.stage1(float(sims[i]))

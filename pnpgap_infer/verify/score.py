@@ -14,6 +14,15 @@ threshold; a model trained elsewhere may want its own fit.
   ``evidence = STAGE2_SIMILARITY_WEIGHT * similarity - scan_context_distance``, the quantity
   stage 2 ranks by (weight chosen by recall@1 on the same fields), so ranking by score and by
   evidence agree.
+
+**Narrow scans.** The fit saw 360-degree scans only. A query whose Scan Context occupies fewer
+than :data:`STAGE2_FULL_COVERAGE` of the azimuth sectors (a forward-looking 70-degree sensor
+covers 0.2) compares few columns, and its stage-2 logit is scaled by
+``coverage / STAGE2_FULL_COVERAGE`` (:func:`coverage_weight`), towards a score of 0.5. One
+factor per query keeps the ranking; it only makes such matches less certain. On the three
+held-out Livox Mid-70 fields, 86 % of the top-1 answers that reached the shipped model's
+``verified`` threshold without it were false (98 true of 719, new stage 2); with it none
+reaches the threshold. No scan of the 11 held-out 360-degree fields covered less than 0.53.
 """
 
 from __future__ import annotations
@@ -34,11 +43,13 @@ __all__ = [
     "STAGE1_BIAS",
     "STAGE1_SLOPE",
     "STAGE2_BIAS",
+    "STAGE2_FULL_COVERAGE",
     "STAGE2_SIMILARITY_WEIGHT",
     "STAGE2_SLOPE",
     "VERIFY_MIN_SCORE",
     "ScoreCalibration",
     "calibration_of",
+    "coverage_weight",
     "stage1_score",
     "stage2_evidence",
     "stage2_score",
@@ -49,6 +60,8 @@ STAGE1_SLOPE = 11.8917
 STAGE2_SIMILARITY_WEIGHT = 0.5
 STAGE2_BIAS = -4.4342
 STAGE2_SLOPE = 15.4183
+#: Azimuth coverage from which a query's Scan Context evidence counts fully (module docstring).
+STAGE2_FULL_COVERAGE = 0.75
 #: ``Match.verified`` needs at least this stage-2 score: single-query precision 0.986 / 0.987
 #: (recall 0.83 / 0.72) on the orchard / cherry fields above.
 VERIFY_MIN_SCORE = 0.7
@@ -59,6 +72,16 @@ def _sigmoid(value: float) -> float:
         return 1.0 / (1.0 + math.exp(-value))
     exp = math.exp(value)
     return exp / (1.0 + exp)
+
+
+def coverage_weight(coverage: float) -> float:
+    """Factor on a query's stage-2 logit: 1 from :data:`STAGE2_FULL_COVERAGE` up, linear below.
+
+    ``coverage`` is the fraction of azimuth sectors the query's Scan Context occupies.
+    """
+    if not 0.0 <= coverage <= 1.0:
+        raise ValueError(f"coverage must be in [0, 1], got {coverage}")
+    return min(1.0, coverage / STAGE2_FULL_COVERAGE)
 
 
 #: Key of a model's own score fit in its sidecar's ``extra``.
@@ -88,10 +111,15 @@ class ScoreCalibration:
         return self.stage2_similarity_weight * sims - np.asarray(distances, dtype=np.float64)
 
     def stage2(
-        self, similarities: npt.ArrayLike, distances: npt.ArrayLike
+        self, similarities: npt.ArrayLike, distances: npt.ArrayLike, *, coverage: float = 1.0
     ) -> npt.NDArray[np.float64]:
-        """Scores of verified candidates from similarities and Scan Context distances."""
+        """Scores of verified candidates from similarities and Scan Context distances.
+
+        ``coverage``: the query's azimuth coverage; below :data:`STAGE2_FULL_COVERAGE` the
+        logits shrink towards 0 (see "Narrow scans" in the module docstring).
+        """
         logits = self.stage2_bias + self.stage2_slope * self.evidence(similarities, distances)
+        logits *= coverage_weight(coverage)
         return np.asarray(0.5 * (1.0 + np.tanh(0.5 * logits)), dtype=np.float64)
 
     def to_dict(self) -> dict[str, float]:
