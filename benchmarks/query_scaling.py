@@ -12,11 +12,15 @@ exact flat search and the rate at which the true source row comes first.
 
 Backends (``backends``): ``faiss-flat``, ``faiss-hnsw``, ``faiss-ivf`` (the local database's
 indexes) and ``milvus-lite`` (a fleet map, :class:`pnpgap_infer.fleet.MilvusPlaceDatabase`, on
-Milvus Lite with an HNSW index of the same M / efConstruction / ef as FAISS HNSW). For Milvus
-"build" is the upserts through the backend plus the flush and index build, "size" the Milvus
-Lite folder on disk, and the single-query latency is ``search_rows`` of the backend (what the
-recognizer calls: the entities come back with it); the batched figure sends 100 queries per
-request to the client.
+Milvus Lite with an HNSW index of the same M / efConstruction / ef as FAISS HNSW; the params
+column shows what the collection reports it was built with). For Milvus "build" is the upserts
+through the backend plus the flush and index build (``insert_s`` the upserts alone), "size" the
+Milvus Lite folder on disk, and the single-query latency is ``search_rows`` of the backend (what
+the recognizer calls: the entities come back with it), sampled for at most
+``milvus_latency_budget_s`` (at least 10 queries); the batched figure sends 100 queries per
+request to the client. ``milvus_ef_search`` adds a row per further HNSW beam on the same
+collection (Milvus Lite's cost per request is mostly not the graph walk, so a wider beam is
+cheap there).
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ INDEX_TYPES = ("flat", "hnsw", "ivf")
 BACKENDS = ("faiss-flat", "faiss-hnsw", "faiss-ivf", "milvus-lite")
 DEFAULT_SIZES = (1_000, 10_000, 100_000)
 MILLION = 1_000_000
+_SHORT = {"efConstruction": "efC"}  # build-parameter names as the FAISS rows print them
 
 
 @dataclass(frozen=True)
@@ -62,6 +67,8 @@ class QueryScalingConfig:
         seed: seed of the random vectors.
         backends: when given, what to measure instead of ``index_types``: any of
             :data:`BACKENDS` (``milvus-lite`` needs the ``fleet`` extra).
+        milvus_ef_search: further HNSW beams measured on the Milvus Lite collection.
+        milvus_latency_budget_s: seconds of single-query sampling per Milvus Lite row.
     """
 
     sizes: tuple[int, ...] = DEFAULT_SIZES
@@ -79,6 +86,8 @@ class QueryScalingConfig:
     threads: int | None = None
     seed: int = 0
     backends: tuple[str, ...] = ()
+    milvus_ef_search: tuple[int, ...] = ()
+    milvus_latency_budget_s: float = 60.0
 
     def __post_init__(self) -> None:
         unknown_backends = [b for b in self.backends if b not in BACKENDS]
@@ -103,6 +112,12 @@ class QueryScalingConfig:
             raise ValueError(f"noise must be a finite value >= 0, got {self.noise}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
+        if any(ef < 1 for ef in self.milvus_ef_search):
+            raise ValueError(f"milvus_ef_search values must be >= 1, got {self.milvus_ef_search}")
+        if not (math.isfinite(self.milvus_latency_budget_s) and self.milvus_latency_budget_s > 0):
+            raise ValueError(
+                f"milvus_latency_budget_s must be > 0, got {self.milvus_latency_budget_s}"
+            )
 
 
 def _unit(rows: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
@@ -212,26 +227,26 @@ def _measure_milvus(
     sources: npt.NDArray[np.int64],
     exact_top1: npt.NDArray[np.int64],
     config: QueryScalingConfig,
-) -> dict[str, Any]:
-    """The ``milvus-lite`` row: a fleet map in a temporary Milvus Lite file."""
+) -> list[dict[str, Any]]:
+    """The ``milvus-lite`` rows (one per HNSW beam): a fleet map in a temporary Milvus Lite file."""
     import tempfile
     from pathlib import Path
 
-    from pnpgap_infer.fleet import MilvusPlaceDatabase, place_key
+    from pnpgap_infer.fleet import MilvusIndexSpec, MilvusPlaceDatabase, place_key
+    from pnpgap_infer.fleet.milvus_index import search_params
 
     size, dim = database.shape
+    spec = MilvusIndexSpec(
+        hnsw_m=config.hnsw_m,
+        hnsw_ef_construction=config.hnsw_ef_construction,
+        ef=config.hnsw_ef_search,
+    )
+    rows = []
     with tempfile.TemporaryDirectory(prefix="pnpgap-milvus-bench-") as work:
         path = Path(work) / "bench.db"
+        uri = f"milvus-lite:{path}?timeout=3600"
         start = time.perf_counter()
-        fleet = MilvusPlaceDatabase.open(
-            f"milvus-lite:{path}?timeout=600",
-            descriptor_dim=dim,
-            verification=None,
-            index_type="HNSW",
-            hnsw_m=config.hnsw_m,
-            hnsw_ef_construction=config.hnsw_ef_construction,
-        )
-        fleet.search_ef = config.hnsw_ef_search
+        fleet = MilvusPlaceDatabase.open(uri, descriptor_dim=dim, verification=None, index=spec)
         chunk = 10_000
         for first in range(0, size, chunk):
             stop = min(size, first + chunk)
@@ -246,52 +261,70 @@ def _measure_milvus(
                 stage2=[None] * count,
                 seqs=np.arange(first, stop, dtype=np.int64),
             )
+        insert_s = time.perf_counter() - start
         fleet.flush()
         fleet.close()
-        # Reopened, the collection loads its sealed, indexed segments.
-        fleet = MilvusPlaceDatabase.open(f"milvus-lite:{path}?timeout=600", create=False)
-        fleet.search_ef = config.hnsw_ef_search
+        # Reopened, the collection loads its sealed, indexed segments from disk.
+        fleet = MilvusPlaceDatabase.open(uri, create=False, index=spec)
         build_s = time.perf_counter() - start
         size_bytes = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+        built = " ".join(f"{_SHORT.get(k, k)}={v}" for k, v in sorted(fleet.index_params.items()))
         keys = {
             key: row
             for row, key in enumerate(
                 place_key("robot0", "session0", str(row)) for row in range(size)
             )
         }
-        for row in queries[:8]:
-            fleet.search_rows(row, config.k)  # warm-up
-        samples = []
-        for row in queries[: config.latency_queries]:
+        for ef in dict.fromkeys((config.hnsw_ef_search, *config.milvus_ef_search)):
+            fleet.search_ef = ef
+            single = _milvus_single_latency(fleet, queries, config)
+            client = fleet._client  # the raw client: one request of many queries
+            request = search_params(fleet.index_type, MilvusIndexSpec(ef=ef), config.k)
+            top1 = np.empty(len(queries), dtype=np.int64)
             start = time.perf_counter()
-            fleet.search_rows(row, config.k)
-            samples.append((time.perf_counter() - start) * 1e3)
-        single = Timing.from_samples(samples)
-        client = fleet._client  # the raw client: one request of many queries
-        start = time.perf_counter()
-        top1 = np.empty(len(queries), dtype=np.int64)
-        for first in range(0, len(queries), 100):
-            hits = client.search(
-                fleet.target.collection,
-                data=queries[first : first + 100].tolist(),
-                anns_field="descriptor",
-                limit=config.k,
-                search_params={"metric_type": "IP", "params": {"ef": config.hnsw_ef_search}},
+            for first in range(0, len(queries), 100):
+                hits = client.search(
+                    fleet.target.collection,
+                    data=queries[first : first + 100].tolist(),
+                    anns_field="descriptor",
+                    limit=config.k,
+                    search_params=request,
+                )
+                top1[first : first + len(hits)] = [keys[int(h[0].id)] if h else -1 for h in hits]
+            batch_ms = (time.perf_counter() - start) * 1e3
+            rows.append(
+                {
+                    "size": size,
+                    "index": "milvus-lite",
+                    "params": f"{fleet.index_type} {built} efS={ef}",
+                    "build_s": build_s,
+                    "insert_s": insert_s,
+                    "index_bytes": size_bytes,
+                    "single_query": single.to_dict(),
+                    "batch_query_ms_per_query": batch_ms / len(queries),
+                    "recall_at_1_vs_exact": float(np.mean(top1 == exact_top1)),
+                    "source_top1_rate": float(np.mean(top1 == sources)),
+                }
             )
-            top1[first : first + len(hits)] = [keys[int(h[0].id)] if h else -1 for h in hits]
-        batch_ms = (time.perf_counter() - start) * 1e3
         fleet.close()
-    return {
-        "size": size,
-        "index": "milvus-lite",
-        "params": "HNSW " + _index_params("hnsw", size, config),
-        "build_s": build_s,
-        "index_bytes": size_bytes,
-        "single_query": single.to_dict(),
-        "batch_query_ms_per_query": batch_ms / len(queries),
-        "recall_at_1_vs_exact": float(np.mean(top1 == exact_top1)),
-        "source_top1_rate": float(np.mean(top1 == sources)),
-    }
+    return rows
+
+
+def _milvus_single_latency(
+    fleet: Any, queries: npt.NDArray[np.float32], config: QueryScalingConfig
+) -> Timing:
+    """``search_rows`` one query at a time, for up to the latency budget (>= 10 queries)."""
+    for row in queries[:3]:
+        fleet.search_rows(row, config.k)  # warm-up
+    samples: list[float] = []
+    deadline = time.perf_counter() + config.milvus_latency_budget_s
+    for row in queries[: config.latency_queries]:
+        start = time.perf_counter()
+        fleet.search_rows(row, config.k)
+        samples.append((time.perf_counter() - start) * 1e3)
+        if len(samples) >= 10 and time.perf_counter() > deadline:
+            break
+    return Timing.from_samples(samples)
 
 
 def run_query_scaling(config: QueryScalingConfig, *, show_progress: bool = False) -> dict[str, Any]:
@@ -318,7 +351,7 @@ def run_query_scaling(config: QueryScalingConfig, *, show_progress: bool = False
                 rows.append(row)
         if "milvus-lite" in config.backends and exact is not None:
             logger.info("query scaling: milvus-lite over %d vectors", size)
-            rows.append(_measure_milvus(database, queries, sources, exact, config))
+            rows.extend(_measure_milvus(database, queries, sources, exact, config))
         del database
     result: dict[str, Any] = {
         "benchmark": "query_scaling",

@@ -10,11 +10,13 @@ from __future__ import annotations
 from .backend import PlaceBackend
 from .factory import open_place_backend
 from .milvus import FleetConnectionError, MilvusPlaceDatabase, place_key
+from .milvus_index import MilvusIndexSpec
 from .transfer import export_from_milvus, export_to_milvus
 from .uri import MilvusTarget, is_backend_uri, parse_backend_uri
 
 __all__ = [
     "FleetConnectionError",
+    "MilvusIndexSpec",
     "MilvusPlaceDatabase",
     "MilvusTarget",
     "PlaceBackend",

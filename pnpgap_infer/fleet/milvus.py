@@ -61,12 +61,21 @@ from ..se3 import position_quaternion_to_matrix
 from ..verify.scan_context import normalize_columns
 from ..verify.score import DEFAULT_CALIBRATION, ScoreCalibration
 from ..verify.store import PlaceSignature, VerificationSpec
+from .milvus_index import (
+    MILVUS_INDEX_TYPES,
+    MilvusIndexSpec,
+    build_params_of,
+    check_build_params,
+    index_request,
+    search_params,
+)
 from .uri import MilvusTarget, check_name, parse_backend_uri
 
 __all__ = [
     "COLLECTION_KIND",
     "MILVUS_INDEX_TYPES",
     "FleetConnectionError",
+    "MilvusIndexSpec",
     "MilvusPlaceDatabase",
     "place_key",
 ]
@@ -75,7 +84,6 @@ logger = logging.getLogger(__name__)
 
 COLLECTION_KIND = "pnpgap-fleet-map"
 FORMAT_VERSION = 1
-MILVUS_INDEX_TYPES = ("HNSW", "FLAT", "IVF_FLAT")
 _HINT = needs("a Milvus fleet map", "pymilvus", extras=["fleet"])
 _BATCH = 1000  # entities per upsert request (a gRPC message stays far below its 64 MiB cap)
 _ATTEMPTS = 4  # tries per request; writes are upserts, so a repeat is harmless
@@ -83,6 +91,7 @@ _RETRY_DELAY_S = 0.2  # first back-off; doubled per try (0.2 + 0.4 + 0.8 s)
 _CACHE_PLACES = 8192  # entities kept from recent searches for match_at / stage2_contexts
 _RECENT_KEPT = 100_000  # keys of this client's own recent adds (exclude_recent)
 _MAX_LIMIT = 16_384  # Milvus's top-k limit
+_CREATE_RACE_S = 5.0  # how long a losing creator waits for the winner's collection to appear
 _MAX_VARCHAR = 65_535
 _SCAN_ID_CHARS = 1024
 # The stage-2 codes use the same scales as the local database (verify/store.py).
@@ -144,8 +153,10 @@ class MilvusPlaceDatabase:
         self._cache_lock = threading.Lock()  # queries may run in threads beside an add
         self._recent: deque[int] = deque(maxlen=_RECENT_KEPT)
         self._newest_stamp: float | None = None
-        self.index_params: dict[str, Any] = {}
-        self.search_ef = 64
+        self.index_type = "HNSW"  # read back from the collection at open
+        self.index_params: dict[str, int] = {}  # build parameters the collection reports
+        self.search_ef = 64  # HNSW search beam; raised to k when k is larger
+        self.search_nprobe = 16  # IVF_FLAT lists visited per query
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -158,9 +169,7 @@ class MilvusPlaceDatabase:
         model_path: str | None = None,
         verification: VerificationSpec | None = None,
         create: bool = True,
-        index_type: str = "HNSW",
-        hnsw_m: int = 32,
-        hnsw_ef_construction: int = 80,
+        index: MilvusIndexSpec | None = None,
     ) -> MilvusPlaceDatabase:
         """Connect and open (or create) the collection, checked against the model.
 
@@ -173,21 +182,19 @@ class MilvusPlaceDatabase:
             verification: stage-2 data a *new* collection keeps (an existing one keeps its
                 own settings, as a loaded local database does).
             create: create the collection when it does not exist (else refuse).
-            index_type: vector index of a new collection: HNSW, FLAT (exact) or IVF_FLAT.
-            hnsw_m, hnsw_ef_construction: HNSW build parameters.
+            index: the vector index of a new collection (default HNSW, M=32,
+                efConstruction=80) and the search knobs (``ef``, ``nprobe``) of this client.
 
         Raises:
             FleetConnectionError: the server does not answer within the URI's timeout.
             ConcurrentWriteError: another process has the Milvus Lite file open.
             IndexMismatchError: the collection belongs to another model or dimension, or is
-                not a pnpgap fleet map; or it does not exist and ``create`` is False.
+                not a pnpgap fleet map; or it does not exist and ``create`` is False; or
+                the engine built a new collection's index with other parameters.
             ImportError: pymilvus is not installed (names the extra).
         """
         target = uri if isinstance(uri, MilvusTarget) else parse_backend_uri(uri)
-        if index_type not in MILVUS_INDEX_TYPES:
-            raise ValueError(
-                f"index_type must be one of {list(MILVUS_INDEX_TYPES)}, got {index_type!r}"
-            )
+        spec = MilvusIndexSpec() if index is None else index
         client = _connect(target)
         name = target.collection
         try:
@@ -206,16 +213,12 @@ class MilvusPlaceDatabase:
                     model_onnx_sha256=model_onnx_sha256,
                     model_path=model_path,
                     verification=verification,
-                    index_params={
-                        "index_type": index_type,
-                        "params": {"M": hnsw_m, "efConstruction": hnsw_ef_construction}
-                        if index_type == "HNSW"
-                        else ({"nlist": 128} if index_type == "IVF_FLAT" else {}),
-                    },
+                    index=spec,
                 )
             database = cls._checked_open(
                 client, target, descriptor_dim=descriptor_dim, model_onnx_sha256=model_onnx_sha256
             )
+            database.search_ef, database.search_nprobe = spec.ef, spec.nprobe
         except BaseException:
             client.close()
             raise
@@ -274,6 +277,7 @@ class MilvusPlaceDatabase:
             model_path=properties.get("pnpgap.model_path") or None,
             verification=verification,
         )
+        database.index_type, database.index_params = _described_index(client, target)
         _call(target, "load_collection", lambda: client.load_collection(name))
         return database
 
@@ -442,15 +446,23 @@ class MilvusPlaceDatabase:
     def flush(self) -> None:
         """Make every write durable on the server (Milvus seals its growing segments).
 
-        Milvus Lite builds a segment's vector index only when the collection is loaded, and
-        searches segments sealed after that by brute force; so on Milvus Lite a flush also
-        reloads the collection (indexes already built are read back, new ones built). A
-        Milvus server indexes sealed segments by itself.
+        Milvus Lite 3.x seals the unflushed rows into a segment and, while the collection is
+        loaded, indexes it in a background thread; until that ends the segment is searched
+        by brute force. Loading builds the missing indexes in the caller's request instead,
+        so on Milvus Lite a flush releases the collection, seals, and loads it again: it
+        returns with every segment indexed, and the background thread (which skips a
+        released collection) does not build the same index a second time (measured: 20,000
+        places indexed in half the time). Searches from other threads fail meanwhile. A
+        Milvus server indexes sealed segments by itself, so there it only seals.
         """
         name = self.target.collection
-        _call(self.target, "flush", lambda: self._client.flush(name))
-        if self.target.lite:
-            _call(self.target, "release_collection", lambda: self._client.release_collection(name))
+        if not self.target.lite:
+            _call(self.target, "flush", lambda: self._client.flush(name))
+            return
+        _call(self.target, "release_collection", lambda: self._client.release_collection(name))
+        try:
+            _call(self.target, "flush", lambda: self._client.flush(name))
+        finally:
             _call(self.target, "load_collection", lambda: self._client.load_collection(name))
 
     def save(self, path: str | Path | None = None, *, replace: bool = False) -> Path | None:
@@ -550,7 +562,8 @@ class MilvusPlaceDatabase:
         )
         fields = [*_META_FIELDS, *_QUAT_FIELDS] + (["stage2"] if self._verification else [])
         name = self.target.collection
-        ef = max(self.search_ef, k)
+        knobs = MilvusIndexSpec(ef=self.search_ef, nprobe=self.search_nprobe)
+        request = search_params(self.index_type, knobs, k)
         hits = _call(
             self.target,
             "search",
@@ -561,7 +574,7 @@ class MilvusPlaceDatabase:
                 limit=k,
                 filter=expression,
                 output_fields=fields,
-                search_params={"metric_type": "IP", "params": {"ef": ef, "nprobe": 16}},
+                search_params=request,
             ),
         )[0]
         similarities = np.array([hit["distance"] for hit in hits], dtype=np.float32)
@@ -881,7 +894,7 @@ def _create_collection(
     model_onnx_sha256: str | None,
     model_path: str | None,
     verification: VerificationSpec | None,
-    index_params: dict[str, Any],
+    index: MilvusIndexSpec,
 ) -> None:
     pymilvus = _pymilvus()
     types = pymilvus.DataType
@@ -907,12 +920,11 @@ def _create_collection(
             )
         schema.add_field("stage2", types.VARCHAR, max_length=max(chars, 1))
     params = client.prepare_index_params()
-    params.add_index(
-        "descriptor",
-        index_type=index_params["index_type"],
-        metric_type="IP",
-        params=index_params["params"],
-    )
+    request = index_request(index)
+    params.add_index("descriptor", **{k: v for k, v in request.items() if k != "params"})
+    # pymilvus 3 flattens ``params=``; Milvus Lite 3.2 reads only the nested key (see
+    # milvus_index), so the request's configuration dict carries it as well.
+    params[-1].get_index_configs()["params"] = request["params"]
     properties = {
         "pnpgap.kind": COLLECTION_KIND,
         "pnpgap.format_version": str(FORMAT_VERSION),
@@ -934,10 +946,44 @@ def _create_collection(
             ),
         )
     except (IndexMismatchError, FleetConnectionError):
-        # Another process created it first: the checks that follow judge its settings.
-        if not client.has_collection(name):
+        # Another process is creating it ("already exists", or Milvus Lite's "File exists"
+        # while that process has not yet registered it): the checks that follow judge its
+        # settings once it is there.
+        if not _appears(client, name, _CREATE_RACE_S):
             raise
+        return
+    check_build_params(target.uri, index, _describe_vector_index(client, target), lite=target.lite)
     logger.debug("created fleet map collection %s (%d-d)", target.uri, dim)
+
+
+def _describe_vector_index(client: Any, target: MilvusTarget) -> dict[str, Any]:
+    """The ``describe_index`` answer of the descriptor field's index ({} if none)."""
+    name = target.collection
+    names = _call(
+        target, "list_indexes", lambda: client.list_indexes(name, field_name="descriptor")
+    )
+    if not names:
+        return {}
+    found = _call(target, "describe_index", lambda: client.describe_index(name, names[0]))
+    return dict(found or {})
+
+
+def _described_index(client: Any, target: MilvusTarget) -> tuple[str, dict[str, int]]:
+    """(index type, reported build parameters) of a collection's descriptor index."""
+    described = _describe_vector_index(client, target)
+    index_type = str(described.get("index_type") or "HNSW").upper()
+    return index_type, build_params_of(described)
+
+
+def _appears(client: Any, name: str, within_s: float) -> bool:
+    """Whether collection ``name`` exists within ``within_s`` seconds (polled)."""
+    deadline = time.monotonic() + within_s
+    while True:
+        if client.has_collection(name):
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
 
 
 def _column(values: npt.ArrayLike | None, count: int, name: str) -> npt.NDArray[np.float64]:

@@ -203,13 +203,28 @@ def test_query_scaling_measures_milvus_lite_beside_faiss() -> None:
     from benchmarks.query_scaling import QueryScalingConfig, run_query_scaling
 
     config = QueryScalingConfig(
-        sizes=(300,), queries=20, latency_queries=3, backends=("faiss-hnsw", "milvus-lite")
+        sizes=(300,),
+        queries=20,
+        latency_queries=3,
+        backends=("faiss-hnsw", "milvus-lite"),
+        milvus_ef_search=(128,),
     )
     rows = run_query_scaling(config)["results"]
-    assert [r["index"] for r in rows] == ["hnsw", "milvus-lite"]
-    assert rows[1]["recall_at_1_vs_exact"] >= 0.9 and rows[1]["single_query"]["median_ms"] > 0
+    assert [r["index"] for r in rows] == ["hnsw", "milvus-lite", "milvus-lite"]
+    # The params column is what the collection reports it was built with.
+    assert [r["params"] for r in rows[1:]] == [
+        "HNSW M=32 efC=80 efS=64",
+        "HNSW M=32 efC=80 efS=128",
+    ]
+    for row in rows[1:]:
+        assert row["recall_at_1_vs_exact"] >= 0.9 and row["single_query"]["median_ms"] > 0
+        assert 0 < row["insert_s"] <= row["build_s"]
     with pytest.raises(ValueError, match="unknown backend"):
         QueryScalingConfig(backends=("milvus",))
+    with pytest.raises(ValueError, match="milvus_ef_search values must be >= 1"):
+        QueryScalingConfig(milvus_ef_search=(0,))
+    with pytest.raises(ValueError, match="milvus_latency_budget_s must be > 0"):
+        QueryScalingConfig(milvus_latency_budget_s=0.0)
 
 
 def tree_scan(seed: int) -> npt.NDArray[np.float32]:

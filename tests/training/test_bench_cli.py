@@ -65,6 +65,12 @@ def test_bench_query_scaling_tiny_run(tmp_path: Path) -> None:
     assert flat["recall_at_1_vs_exact"] == 1.0 and flat["source_top1_rate"] > 0.9
 
 
+def test_bench_query_scaling_names_a_bad_milvus_ef() -> None:
+    result = runner.invoke(app, ["bench", "query-scaling", "--milvus-ef", "128,wide"])
+    assert result.exit_code == 2
+    assert "--milvus-ef: 'wide' is not a whole number" in result.output
+
+
 def test_bench_runtime_rejects_unknown_model() -> None:
     result = runner.invoke(app, ["bench", "runtime", "--models", "pgap,nope"])
     assert result.exit_code == 2

@@ -42,6 +42,19 @@ def _split_models(text: str) -> tuple[str, ...]:
     return names
 
 
+def _int_list(text: str, option: str) -> tuple[int, ...]:
+    """Parse "128,256" into (128, 256); an error names the option and the bad item."""
+    values = []
+    for part in text.split(","):
+        if not part.strip():
+            continue
+        try:
+            values.append(int(part))
+        except ValueError:
+            raise ValueError(f"{option}: {part.strip()!r} is not a whole number") from None
+    return tuple(values)
+
+
 def _check_device(value: str) -> str:
     if value not in ("cpu", "cuda"):
         raise typer.BadParameter(f"device must be cpu or cuda, got {value!r}")
@@ -202,6 +215,9 @@ def query_scaling(
     threads: int | None = typer.Option(None, "--threads", min=1, help="FAISS threads."),
     ivf_nprobe: int = typer.Option(8, "--nprobe", min=1, help="IVF cells visited per query."),
     hnsw_ef_search: int = typer.Option(64, "--ef-search", min=1, help="HNSW search beam."),
+    milvus_ef: str = typer.Option(
+        "", "--milvus-ef", help="Further HNSW beams measured on Milvus Lite, e.g. 128,256."
+    ),
 ) -> None:
     """FAISS search latency, memory and recall@1 (vs exact) against database size.
 
@@ -216,6 +232,8 @@ def query_scaling(
         pnpgap bench query-scaling --sizes 1k --queries 50 --latency-queries 10
 
         pnpgap bench query-scaling --backend faiss-hnsw,milvus-lite --sizes 10k,100k
+
+        pnpgap bench query-scaling --backend faiss-hnsw,milvus-lite --milvus-ef 128,256
     """
     try:
         _checkout_on_path()
@@ -238,6 +256,7 @@ def query_scaling(
             ivf_nprobe=ivf_nprobe,
             hnsw_ef_search=hnsw_ef_search,
             backends=tuple(b.strip() for b in (backends or "").split(",") if b.strip()),
+            milvus_ef_search=_int_list(milvus_ef, "--milvus-ef"),
         )
     except ValueError as err:
         raise typer.BadParameter(str(err)) from err
