@@ -17,6 +17,10 @@ adds it::
 **Two stages.** ``query`` takes the ``top_k`` (default :data:`DEFAULT_TOP_K`) most similar
 descriptors from FAISS, then re-ranks them by a calibrated score that adds the Scan Context
 distance of each candidate (stored at ``add`` time, 1.2 KB per place), and reports the yaw.
+Scans that cover only part of the azimuth (a forward-looking sensor) are compared only at
+yaws where both cover enough of the same sectors, and their score counts that evidence by
+coverage (:data:`~.verify.scan_context.STAGE2_MIN_SHARED_COVERAGE`,
+:func:`~.verify.score.coverage_weight`).
 Databases saved before stage 2 existed (or built with ``verification=False``) answer with
 stage 1 only. Methods that take ``points`` take raw scans; descriptors have their own
 methods (``add_descriptor``, ``add_descriptors``, ``query_descriptor``).

@@ -20,9 +20,10 @@ than :data:`STAGE2_FULL_COVERAGE` of the azimuth sectors (a forward-looking 70-d
 covers 0.2) compares few columns, and its stage-2 logit is scaled by
 ``coverage / STAGE2_FULL_COVERAGE`` (:func:`coverage_weight`), towards a score of 0.5. One
 factor per query keeps the ranking; it only makes such matches less certain. On the three
-held-out Livox Mid-70 fields, 86 % of the top-1 answers that reached the shipped model's
-``verified`` threshold without it were false (98 true of 719, new stage 2); with it none
-reaches the threshold. No scan of the 11 held-out 360-degree fields covered less than 0.53.
+held-out Livox Mid-70 fields, 87 % of the top-1 answers that reached the shipped model's
+``verified`` threshold without it were false (116 true of 868; 98 of 719 with the
+shared-coverage shifts); with it none reaches the threshold. No scan of the 11 held-out
+360-degree fields covered less than 0.53.
 """
 
 from __future__ import annotations
