@@ -85,7 +85,9 @@ logger = logging.getLogger(__name__)
 COLLECTION_KIND = "pnpgap-fleet-map"
 FORMAT_VERSION = 1
 _HINT = needs("a Milvus fleet map", "pymilvus", extras=["fleet"])
-_BATCH = 1000  # entities per upsert request (a gRPC message stays far below its 64 MiB cap)
+# Entities per upsert request: far below gRPC's 64 MiB message cap, and the fastest size
+# measured on Milvus Lite (10k places: 2.7-3.6 s, against 4.4-4.7 s at 5,000 and 4.7-5.4 at 250).
+_BATCH = 1000
 _ATTEMPTS = 4  # tries per request; writes are upserts, so a repeat is harmless
 _RETRY_DELAY_S = 0.2  # first back-off; doubled per try (0.2 + 0.4 + 0.8 s)
 _CACHE_PLACES = 8192  # entities kept from recent searches for match_at / stage2_contexts
@@ -155,7 +157,7 @@ class MilvusPlaceDatabase:
         self._newest_stamp: float | None = None
         self.index_type = "HNSW"  # read back from the collection at open
         self.index_params: dict[str, int] = {}  # build parameters the collection reports
-        self.search_ef = 64  # HNSW search beam; raised to k when k is larger
+        self.search_ef = MilvusIndexSpec.ef  # HNSW search beam; raised to k when k is larger
         self.search_nprobe = 16  # IVF_FLAT lists visited per query
 
     # ------------------------------------------------------------------ opening
@@ -183,7 +185,8 @@ class MilvusPlaceDatabase:
                 own settings, as a loaded local database does).
             create: create the collection when it does not exist (else refuse).
             index: the vector index of a new collection (default HNSW, M=32,
-                efConstruction=80) and the search knobs (``ef``, ``nprobe``) of this client.
+                efConstruction=80) and the search knobs of this client (``ef`` 128,
+                ``nprobe`` 16).
 
         Raises:
             FleetConnectionError: the server does not answer within the URI's timeout.

@@ -43,7 +43,9 @@ class MilvusIndexSpec:
         hnsw_m: HNSW neighbours per node (FAISS HNSW's default in pnpgap: 32).
         hnsw_ef_construction: HNSW build beam width.
         ivf_nlist: IVF_FLAT lists.
-        ef: HNSW search beam (raised to k when k is larger); recall rises with it.
+        ef: HNSW search beam (raised to k when k is larger). 128, not FAISS HNSW's 64: on
+            Milvus Lite a request's time is mostly spent outside the graph, and at 100k
+            places ef 128 lifted recall@1 from 0.913 to 0.985 at the same query time.
         nprobe: IVF_FLAT lists visited per query.
     """
 
@@ -51,7 +53,7 @@ class MilvusIndexSpec:
     hnsw_m: int = 32
     hnsw_ef_construction: int = 80
     ivf_nlist: int = 128
-    ef: int = 64
+    ef: int = 128
     nprobe: int = 16
 
     def __post_init__(self) -> None:
