@@ -592,19 +592,27 @@ def _check_resume_order(state: dict[str, Any], seed: int, world: int, path: Path
         )
 
 
-def _init_descriptor(model: PlaceModel, path: Path, kind: str) -> None:
-    """Start from another run's descriptor weights (fine-tuning on new fields).
+def _read_init_source(path: Path) -> Any:
+    """Read what ``train.init_from`` names before the scan caches are built, so a bad path
+    fails in seconds, not after minutes of caching.
 
     ``path`` is a checkpoint, an ``.onnx`` written by ``pnpgap export`` (rebuilt by
     :mod:`.onnx_import`), or the word ``default``: the shipped model.
 
     Raises:
-        ConfigError: the checkpoint holds another network or other hyper-parameters.
         ModelFileError: missing or unreadable checkpoint, or an ONNX file pnpgap did not export.
     """
     from .onnx_import import load_descriptor_source
 
-    loaded = load_descriptor_source(path)
+    return load_descriptor_source(path)
+
+
+def _init_descriptor(model: PlaceModel, loaded: Any, path: Path, kind: str) -> None:
+    """Start from another run's descriptor weights (fine-tuning on new fields).
+
+    Raises:
+        ConfigError: the source holds another network or other hyper-parameters.
+    """
     built = _plain(getattr(model.descriptor, "hparams")())  # noqa: B009
     if loaded.model_kind != kind or _plain(loaded.model_hparams) != built:
         raise ConfigError(
@@ -654,6 +662,7 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
         if resume and not last_path.is_file():
             raise ModelFileError(f"{last_path}: --resume needs the last checkpoint of a run")
         out_dir.mkdir(parents=True, exist_ok=True)
+    init_source = _read_init_source(Path(tc.init_from)) if tc.init_from and not resume else None
     _barrier(ctx)
     device = _resolve_device(tc.device, ctx)
     amp_dtype = _amp_dtype(config, device)
@@ -705,8 +714,8 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
     optimizer = build_optimizer(model, config)
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
-    if tc.init_from and not resume:
-        _init_descriptor(model, Path(tc.init_from), mc.kind)
+    if init_source is not None:
+        _init_descriptor(model, init_source, Path(str(tc.init_from)), mc.kind)
     start_epoch, history = 0, []
     already_stopped = False
     best_recall: float | None = None

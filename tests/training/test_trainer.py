@@ -121,3 +121,14 @@ def test_init_from_starts_with_that_runs_descriptor(
     )
     with pytest.raises(ConfigError, match="init_from"):
         train(other)
+
+
+def test_missing_init_from_fails_before_caching(
+    tiny_sequences: dict[str, Path], tmp_path: Path
+) -> None:
+    from pnpgap_infer.errors import ModelFileError
+
+    config = _config(tiny_sequences, tmp_path / "run", f"train.init_from={tmp_path / 'no.pt'}")
+    with pytest.raises(ModelFileError, match=r"no\.pt"):
+        train(config)
+    assert not (tmp_path / "cache").exists()
