@@ -63,7 +63,7 @@ def collect_answers(
     from pnpgap_infer import PlaceRecognizer
     from pnpgap_infer.io import read_scan
     from pnpgap_infer.progress import track
-    from pnpgap_infer.verify.scan_context import normalize_columns, scan_context_distances
+    from pnpgap_infer.verify.scan_context import stage2_distances
 
     seq = load_sequence(folder)
     recognizer = PlaceRecognizer(model, threads=threads)
@@ -83,9 +83,7 @@ def collect_answers(
             if signature is None:
                 raise PnpgapError(f"{folder}: the recognizer keeps no Scan Contexts")
             contexts, _ = database.stage2_contexts(found_rows)
-            distances, _ = scan_context_distances(
-                normalize_columns(signature.context), contexts, normalized=True
-            )
+            distances, _ = stage2_distances(signature.context, contexts)
             count = len(found_rows)
             sims[qi, :count], rows[qi, :count], dists[qi, :count] = (
                 found_sims,

@@ -49,12 +49,7 @@ from .preprocess import preprocess_scan
 from .runtime import DescriptorModel
 from .se3 import pose_parts
 from .verify.registration import register_scans
-from .verify.scan_context import (
-    STAGE2_MIN_SHARED_COVERAGE,
-    azimuth_coverage,
-    normalize_columns,
-    scan_context_distances,
-)
+from .verify.scan_context import azimuth_coverage, stage2_distances
 from .verify.score import ScoreCalibration, calibration_of
 from .verify.store import PlaceSignature, VerificationSpec, make_signature, voxel_downsample
 
@@ -510,12 +505,7 @@ class PlaceRecognizer:
         if signature is None:
             raise RuntimeError(f"{source}: no stage-2 signature although the database keeps them")
         contexts, present = self._database.stage2_contexts(rows)
-        distances, yaws = scan_context_distances(
-            normalize_columns(signature.context),
-            contexts,
-            normalized=True,
-            min_shared_coverage=STAGE2_MIN_SHARED_COVERAGE,
-        )
+        distances, yaws = stage2_distances(signature.context, contexts)
         sims = similarities.astype(np.float64)
         calibration = self.score_calibration
         # Places without a signature keep their stage-1 score; they rank by it.

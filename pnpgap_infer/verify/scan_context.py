@@ -45,6 +45,7 @@ __all__ = [
     "scan_context_distance",
     "scan_context_distances",
     "search_scan_contexts",
+    "stage2_distances",
 ]
 
 FloatArray = npt.NDArray[np.float32]
@@ -229,6 +230,25 @@ def _shift_scores(
 def _yaw_of_shift(shift: npt.NDArray[np.int64], sectors: int) -> npt.NDArray[np.float64]:
     yaw = shift * (360.0 / sectors)
     return np.where(yaw > 180.0, yaw - 360.0, yaw)
+
+
+def stage2_distances(
+    query_context: npt.ArrayLike, stored: npt.ArrayLike
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """The runtime's stage-2 comparison: a raw query Scan Context against stored ones (whose
+    columns the database keeps normalised), with :data:`STAGE2_MIN_SHARED_COVERAGE`.
+
+    One function, so the score fit sees exactly the distances the runtime ranks by.
+
+    Returns:
+        ``(distances, yaws_deg)`` as :func:`scan_context_distances`.
+    """
+    return scan_context_distances(
+        normalize_columns(query_context),
+        stored,
+        normalized=True,
+        min_shared_coverage=STAGE2_MIN_SHARED_COVERAGE,
+    )
 
 
 def scan_context_distances(
