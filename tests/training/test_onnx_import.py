@@ -1,4 +1,5 @@
-"""A pnpgap-exported ONNX file back to a trainable PlaceModel: parity, refusals, fine-tuning."""
+"""A pnpgap-exported ONNX file back to a trainable PlaceModel: parity and refusals (fine-tuning
+from it: test_trainer.py)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,6 @@ pytest.importorskip("onnx")
 
 from pnpgap.export.onnx_export import export_descriptor  # noqa: E402
 from pnpgap.training.checkpoint import load_checkpoint  # noqa: E402
-from pnpgap.training.config import ConfigError, load_config  # noqa: E402
 from pnpgap.training.models.pgap_net import PGAPNet  # noqa: E402
 from pnpgap.training.onnx_import import (  # noqa: E402
     add_point_sums,
@@ -22,7 +22,6 @@ from pnpgap.training.onnx_import import (  # noqa: E402
 )
 from pnpgap.training.synth.generate import SynthConfig, plan_field  # noqa: E402
 from pnpgap.training.synth.lidar import simulate_scan  # noqa: E402
-from pnpgap.training.trainer import train  # noqa: E402
 
 from pnpgap_infer.assets import ASSETS_DIR  # noqa: E402
 from pnpgap_infer.contract import INPUT_NAME, OUTPUT_NAME, PreprocessConfig  # noqa: E402
@@ -190,59 +189,6 @@ def test_graph_without_sidecar_hparams_rebuilds_and_gains_point_sums(
     assert chunked.chunk_points == 16 and one_shot.chunk_points is None
     scans = (np.random.default_rng(2).standard_normal((3, 64, 3)) * 10).astype(np.float32)
     np.testing.assert_allclose(chunked.embed(scans), one_shot.embed(scans), rtol=0, atol=1e-5)
-
-
-def _tiny_config(seqs: dict[str, Path], out: Path, *extra: str) -> object:
-    return load_config(
-        preset="ci-tiny",
-        overrides=[
-            f"data.train=[{seqs['train']}]",
-            f"data.val=[{seqs['val']}]",
-            f"data.cache_dir={out.parent / 'cache'}",
-            f"train.out_dir={out}",
-            "train.eval_window_frames=20",
-            "train.epochs=1",
-            *extra,
-        ],
-    )
-
-
-def test_init_from_an_exported_onnx_and_the_shipped_model(
-    tiny_sequences: dict[str, Path], tmp_path: Path
-) -> None:
-    first = train(_tiny_config(tiny_sequences, tmp_path / "a", "model.slc=false"))
-    from pnpgap.export.onnx_export import export_checkpoint
-
-    exported = export_checkpoint(first.last_checkpoint, tmp_path / "a.onnx")
-    frozen = ("train.lr=1e-30", "train.weight_decay=0")
-    tuned = train(
-        _tiny_config(tiny_sequences, tmp_path / "b", *frozen, f"train.init_from={exported}")
-    )
-    # Eval-mode descriptors are the exported graph's, so the untrained recall is the first run's.
-    assert tuned.initial_val_recall_at_1 == pytest.approx(first.history[0]["val_recall_at_1"])
-    source = load_checkpoint(first.last_checkpoint).model.descriptor
-    weights = dict(load_checkpoint(tuned.last_checkpoint).model.descriptor.named_parameters())
-    scans = torch.randn(2, 128, 3) * 10
-    with torch.no_grad():
-        rebuilt = import_onnx(exported).model.descriptor
-        torch.testing.assert_close(rebuilt(scans), source.eval()(scans), rtol=0, atol=1e-5)
-    for name, tensor in rebuilt.named_parameters():
-        torch.testing.assert_close(weights[name], tensor, rtol=0, atol=1e-6, msg=name)
-    if DEFAULT_ONNX.is_file():
-        shipped_run = train(
-            _tiny_config(tiny_sequences, tmp_path / "c", *frozen, "train.init_from=default")
-        )
-        tuned_default = load_checkpoint(shipped_run.last_checkpoint).model.descriptor
-        expected = import_onnx("default").model.descriptor
-        for name, tensor in expected.named_parameters():
-            got = dict(tuned_default.named_parameters())[name]
-            torch.testing.assert_close(got, tensor, rtol=0, atol=1e-6, msg=name)
-    with pytest.raises(ConfigError, match="init_from"):
-        train(
-            _tiny_config(
-                tiny_sequences, tmp_path / "d", "model.local_dim=8", f"train.init_from={exported}"
-            )
-        )
 
 
 def test_sidecar_hparams_that_disagree_with_the_weights_are_refused(tmp_path: Path) -> None:

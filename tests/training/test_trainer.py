@@ -132,3 +132,50 @@ def test_missing_init_from_fails_before_caching(
     with pytest.raises(ModelFileError, match=r"no\.pt"):
         train(config)
     assert not (tmp_path / "cache").exists()
+
+
+def test_init_from_an_exported_onnx_and_the_shipped_model(
+    tiny_sequences: dict[str, Path], tmp_path: Path
+) -> None:
+    pytest.importorskip("onnx")
+    from pnpgap.export.onnx_export import export_checkpoint
+    from pnpgap.training.onnx_import import import_onnx
+
+    from pnpgap_infer.assets import ASSETS_DIR
+
+    default_onnx = ASSETS_DIR / "default.onnx"
+    one = "train.epochs=1"
+    first = train(_config(tiny_sequences, tmp_path / "a", one, "model.slc=false"))
+
+    exported = export_checkpoint(first.last_checkpoint, tmp_path / "a.onnx")
+    frozen = (one, "train.lr=1e-30", "train.weight_decay=0")
+    tuned = train(_config(tiny_sequences, tmp_path / "b", *frozen, f"train.init_from={exported}"))
+    # Eval-mode descriptors are the exported graph's, so the untrained recall is the first run's.
+    assert tuned.initial_val_recall_at_1 == pytest.approx(first.history[0]["val_recall_at_1"])
+    source = load_checkpoint(first.last_checkpoint).model.descriptor
+    weights = dict(load_checkpoint(tuned.last_checkpoint).model.descriptor.named_parameters())
+    scans = torch.randn(2, 128, 3) * 10
+    with torch.no_grad():
+        rebuilt = import_onnx(exported).model.descriptor
+        torch.testing.assert_close(rebuilt(scans), source.eval()(scans), rtol=0, atol=1e-5)
+    for name, tensor in rebuilt.named_parameters():
+        torch.testing.assert_close(weights[name], tensor, rtol=0, atol=1e-6, msg=name)
+    if default_onnx.is_file():
+        shipped_run = train(
+            _config(tiny_sequences, tmp_path / "c", *frozen, "train.init_from=default")
+        )
+        tuned_default = load_checkpoint(shipped_run.last_checkpoint).model.descriptor
+        expected = import_onnx("default").model.descriptor
+        for name, tensor in expected.named_parameters():
+            got = dict(tuned_default.named_parameters())[name]
+            torch.testing.assert_close(got, tensor, rtol=0, atol=1e-6, msg=name)
+    with pytest.raises(ConfigError, match="init_from"):
+        train(
+            _config(
+                tiny_sequences,
+                tmp_path / "d",
+                one,
+                "model.local_dim=8",
+                f"train.init_from={exported}",
+            )
+        )
