@@ -33,7 +33,7 @@ import torch
 from torch import nn
 
 from pnpgap_infer.assets import default_model_path
-from pnpgap_infer.contract import INPUT_NAME, OUTPUT_NAME, PreprocessConfig
+from pnpgap_infer.contract import PreprocessConfig
 from pnpgap_infer.errors import ModelContractError, ModelFileError
 from pnpgap_infer.meta import ModelMeta, meta_path_for, read_model_meta, write_model_meta
 
@@ -67,7 +67,6 @@ SHIPPED_MODEL = "default"
 IMPORT_PARITY_TOLERANCE = 1e-5
 _LAYOUT = "conv1x1-nchw"
 _PRODUCER = "pnpgap"
-_PARITY_SEED = 97
 _CALIBRATION_SCANS = 16
 
 
@@ -303,22 +302,6 @@ def _build(
     return model.eval()
 
 
-def _parity(descriptor: nn.Module, path: Path, num_points: int) -> float:
-    """Max |torch - onnxruntime| on random scans (batch 1 and 3, the trained and an odd count)."""
-    from pnpgap_infer.runtime import DEFAULT_PROVIDERS, build_session
-
-    session = build_session(path, model_path=path, providers=DEFAULT_PROVIDERS, threads=1)
-    rng = np.random.default_rng(_PARITY_SEED)
-    worst = 0.0
-    for batch, points in ((1, num_points), (3, num_points // 2 + 7)):
-        scans = (rng.standard_normal((batch, points, 3)) * 10.0).astype(np.float32)
-        with torch.no_grad():
-            expected = descriptor(_tensor(scans)).numpy()
-        (actual,) = session.run([OUTPUT_NAME], {INPUT_NAME: scans})
-        worst = max(worst, float(np.abs(expected - actual).max()))
-    return worst
-
-
 def import_onnx(
     source: str | Path, *, calibration: npt.NDArray[np.float32] | None = None
 ) -> ImportedModel:
@@ -352,7 +335,9 @@ def import_onnx(
     if scans.ndim != 3 or scans.shape[-1] != 3:
         raise ValueError(f"calibration must be preprocessed scans (B, N, 3), got {scans.shape}")
     model = _build(hparams, weights, scans)
-    parity = _parity(model.descriptor, path, meta.num_points)
+    from pnpgap.export.verify import measure_parity, parity_shapes
+
+    parity = measure_parity(model.descriptor, path, shapes=parity_shapes(meta.num_points))
     if not parity < IMPORT_PARITY_TOLERANCE:
         raise ModelContractError(
             f"{path}: the rebuilt model's descriptors differ from the graph's by {parity:.2e}, "
