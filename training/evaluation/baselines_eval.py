@@ -294,16 +294,6 @@ class MethodsReport:
         return written
 
 
-def _first_onnx_points(models: Sequence[str | Path], default: int = 2048) -> int:
-    """Points per scan of the first exported model (its sidecar), else ``default``."""
-    from pnpgap_infer.meta import read_model_meta
-
-    for model in models:
-        if Path(model).suffix == ".onnx":
-            return read_model_meta(model).num_points
-    return default
-
-
 def evaluate_models_and_baselines(
     sequences: Sequence[str | Path | SequenceData],
     models: Sequence[str | Path],
@@ -359,7 +349,7 @@ def evaluate_models_and_baselines(
         )
 
         folder = Path(untrained_dir or tempfile.mkdtemp(prefix="pnpgap-untrained-"))
-        points = _first_onnx_points(models)
+        points = next((e.preprocess.num_points for e in embedders if e.source == "onnx"), 2048)
         untrained = [
             load_embedder(
                 write_untrained_model(folder, num_points=points),
