@@ -592,23 +592,9 @@ def _check_resume_order(state: dict[str, Any], seed: int, world: int, path: Path
         )
 
 
-def _read_init_source(path: Path) -> Any:
-    """Read what ``train.init_from`` names before the scan caches are built, so a bad path
-    fails in seconds, not after minutes of caching.
-
-    ``path`` is a checkpoint, an ``.onnx`` written by ``pnpgap export`` (rebuilt by
-    :mod:`.onnx_import`), or the word ``default``: the shipped model.
-
-    Raises:
-        ModelFileError: missing or unreadable checkpoint, or an ONNX file pnpgap did not export.
-    """
-    from .onnx_import import load_descriptor_source
-
-    return load_descriptor_source(path)
-
-
-def _init_descriptor(model: PlaceModel, loaded: Any, path: Path, kind: str) -> None:
-    """Start from another run's descriptor weights (fine-tuning on new fields).
+def _init_descriptor(model: PlaceModel, loaded: Any, kind: str) -> None:
+    """Start from another run's descriptor weights (fine-tuning on new fields); ``loaded`` is
+    what :func:`.onnx_import.load_descriptor_source` read for ``train.init_from``.
 
     Raises:
         ConfigError: the source holds another network or other hyper-parameters.
@@ -616,11 +602,11 @@ def _init_descriptor(model: PlaceModel, loaded: Any, path: Path, kind: str) -> N
     built = _plain(getattr(model.descriptor, "hparams")())  # noqa: B009
     if loaded.model_kind != kind or _plain(loaded.model_hparams) != built:
         raise ConfigError(
-            f"train.init_from: {path} holds {loaded.model_kind} {loaded.model_hparams}, "
+            f"train.init_from: {loaded.path} holds {loaded.model_kind} {loaded.model_hparams}, "
             f"expected {kind} {built}"
         )
     model.descriptor.load_state_dict(loaded.model.descriptor.state_dict())
-    logger.info("descriptor initialised from %s (epoch %d)", path, loaded.epoch)
+    logger.info("descriptor initialised from %s (epoch %d)", loaded.path, loaded.epoch)
 
 
 def train(config: ExperimentConfig, *, resume: bool = False) -> TrainResult:
@@ -662,7 +648,12 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
         if resume and not last_path.is_file():
             raise ModelFileError(f"{last_path}: --resume needs the last checkpoint of a run")
         out_dir.mkdir(parents=True, exist_ok=True)
-    init_source = _read_init_source(Path(tc.init_from)) if tc.init_from and not resume else None
+    # Read before the scan caches are built, so a bad path fails in seconds.
+    init_source = None
+    if tc.init_from and not resume:
+        from .onnx_import import load_descriptor_source
+
+        init_source = load_descriptor_source(tc.init_from)
     _barrier(ctx)
     device = _resolve_device(tc.device, ctx)
     amp_dtype = _amp_dtype(config, device)
@@ -715,7 +706,7 @@ def _train(config: ExperimentConfig, ctx: _Dist, *, resume: bool) -> TrainResult
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
     if init_source is not None:
-        _init_descriptor(model, init_source, Path(str(tc.init_from)), mc.kind)
+        _init_descriptor(model, init_source, mc.kind)
     start_epoch, history = 0, []
     already_stopped = False
     best_recall: float | None = None
