@@ -3,9 +3,11 @@
 Variants, each timed through :class:`pnpgap_infer.runtime.DescriptorModel` on the same batch:
 
 - fp32 one-shot: the contract graph, a few scans per ``session.run``;
-- fp32 point-chunked: the point-sums graph in runs of ``chunk_points`` points;
-- int8 QDQ: both graphs quantised as ``pnpgap export --precision int8`` does (calibrated on the
-  benchmark's own scans: the weights are random, only the speed is measured here);
+- fp32 point-chunked: the point-sums graph in runs of ``chunk_points`` points (the sidecar's,
+  and again in runs of ``LONG_RUN_POINTS``);
+- int8 QDQ: both graphs quantised as ``pnpgap export --precision int8`` does, the sums graph
+  rewritten channels-last first (calibrated on the benchmark's own scans: the weights are
+  random, only the speed is measured here), chunked at both run lengths too;
 - fp16: both graphs converted with onnxruntime's float16 converter, inputs kept fp32; where
   onnxruntime has no fp16 kernel for an operator it falls back to fp32 through inserted casts,
   which the report states. bf16 is not offered by onnxruntime's CPU provider for Conv/MatMul.
@@ -22,7 +24,7 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +47,7 @@ logger = logging.getLogger(__name__)
 
 BF16_NOTE = "bf16: not run, onnxruntime's CPU provider has no bf16 Conv/MatMul kernels"
 _PEAK_SHAPE = (2048, 256, 256)
+LONG_RUN_POINTS = 8192
 _PEAK_CALLS = 8
 
 
@@ -56,6 +59,7 @@ class Variant:
     one_shot: Path
     sums: Path | None
     note: str = ""
+    chunk_points: int | None = None  # None: the sidecar's
 
 
 def model_flops(model: Any, batch: int, points: int) -> float:
@@ -140,15 +144,39 @@ def interleaved(
 
 
 def _quantize_pair(model_path: Path, sums: Path | None, scans: npt.NDArray[np.float32]) -> Variant:
-    from pnpgap.export.quantize import _quantize
+    from pnpgap.export.quantize import _quantize, quantize_point_sums
+
+    from pnpgap_infer.meta import read_model_meta
+    from pnpgap_infer.point_sums import PointSumsSpec
 
     one_shot = model_path.with_name(model_path.stem + ".int8.onnx")
     _quantize(model_path, one_shot, scans)
     sums_int8 = None
     if sums is not None:
+        meta = read_model_meta(model_path)
+        spec = PointSumsSpec.from_extra(meta.extra, model_path)
         sums_int8 = sums.with_name(sums.stem + ".int8.onnx")
-        _quantize(sums, sums_int8, scans)
+        quantize_point_sums(
+            sums,
+            sums_int8,
+            scans,
+            num_points=meta.num_points,
+            gram_divisor=spec.gram_divisor if spec is not None else None,
+            opset=meta.opset,
+        )
     return Variant("int8 QDQ", one_shot, sums_int8)
+
+
+def _with_long_runs(found: list[Variant]) -> list[Variant]:
+    """Each point-chunked variant again in runs of ``LONG_RUN_POINTS``: fewer calls per scan
+    (two for 10,000 points instead of three) suit int8, whose uint8 activations are a quarter
+    of fp32's; both precisions get both sizes, so each is judged at its better one."""
+    longer = [
+        replace(variant, chunk_points=LONG_RUN_POINTS)
+        for variant in found
+        if variant.sums is not None and variant.precision in ("fp32", "int8 QDQ")
+    ]
+    return found + longer
 
 
 def _cast_count(path: Path) -> int:
@@ -202,6 +230,7 @@ def variants(model_path: Path, scans: npt.NDArray[np.float32]) -> tuple[list[Var
         found.append(_quantize_pair(model_path, sums_path, scans))
     except ImportError as err:
         notes.append(f"int8: not run ({err})")
+    found = _with_long_runs(found)
     try:
         fp16_one = _fp16_copy(model_path)
         fp16_sums = _fp16_copy(sums_path) if sums_path is not None else None
@@ -241,6 +270,7 @@ def load_variant(
         workers=workers,
         sums_session=sums_session,
         sums_spec=spec,
+        chunk_points=variant.chunk_points if sums_session is not None else None,
     )
     used = threads_used(session, runtime, workers, before, after)
     return runtime, used

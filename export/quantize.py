@@ -2,9 +2,11 @@
 
 Static QDQ quantisation of the per-point 1x1 convolutions (weights int8 per channel, activations
 uint8 calibrated on real scans); the Gram, the FC and the normalisation stay fp32. The
-point-sums graph beside the model (if any) is quantised the same way. Whether int8 is faster
-depends on the CPU (VNNI/AMX int8 kernels, or plain AVX2 where it may not be), so the speed of
-both is measured here and the sidecar records the recommended precision (:mod:`.speed`).
+point-sums graph beside the model (if any) is quantised the same way, after a rewrite into the
+channels-last layout that onnxruntime's int8 kernels run in (:mod:`.int8_layout`). Whether
+int8 is faster depends on the CPU (VNNI/AMX int8 kernels, or plain AVX2 where it may not be),
+so the speed of both is measured here and the sidecar records the recommended precision
+(:mod:`.speed`).
 
 A reduced-precision model must never be silently worse. Recall@1 of the fp32 and int8
 models is measured on a held-out sequence with the paper's protocol; a drop of more than
@@ -38,9 +40,10 @@ from pnpgap_infer.meta import (
 )
 from pnpgap_infer.point_sums import POINT_SUMS_KEY, PointSumsSpec, sums_path_for
 
+from .int8_layout import write_channels_last_sums
 from .speed import measure_precisions
 
-__all__ = ["MAX_RECALL_DROP_PP", "QuantizeReport", "quantize_int8"]
+__all__ = ["MAX_RECALL_DROP_PP", "QuantizeReport", "quantize_int8", "quantize_point_sums"]
 
 logger = logging.getLogger(__name__)
 
@@ -114,12 +117,13 @@ def _same_sequence(first: Path, second: Path) -> bool:
 
 
 def _input_layers(model_path: Path) -> list[str]:
-    """Names of the Conv nodes that read the point coordinates (the first Conv of the graph)."""
+    """Name of the layer that reads the point coordinates: the graph's first Conv or Gemm (the
+    channels-last sums graph computes its first layer as a Gemm)."""
     import onnx
 
     graph = onnx.load(str(model_path)).graph
-    convs = [node.name for node in graph.node if node.op_type == "Conv"]
-    return convs[:1]
+    layers = [node.name for node in graph.node if node.op_type in ("Conv", "Gemm")]
+    return layers[:1]
 
 
 def _quantize(fp32_path: Path, out_path: Path, scans: npt.NDArray[np.float32]) -> None:
@@ -147,6 +151,29 @@ def _quantize(fp32_path: Path, out_path: Path, scans: npt.NDArray[np.float32]) -
             # still about 1.3x faster than fp32 on a 2-core Zen 4).
             nodes_to_exclude=_input_layers(prepared),
         )
+
+
+def quantize_point_sums(
+    fp32_sums: Path,
+    out_path: Path,
+    scans: npt.NDArray[np.float32],
+    *,
+    num_points: int,
+    gram_divisor: float | None,
+    opset: int,
+) -> str:
+    """Quantise a point-sums graph, rewritten channels-last (:mod:`.int8_layout`) where it can
+    be; returns the layout used, ``"channels-last"`` or ``"as-exported"``."""
+    with tempfile.TemporaryDirectory(dir=out_path.parent) as work:
+        channels_last = Path(work) / "channels_last.sums.onnx"
+        parity = write_channels_last_sums(
+            fp32_sums, channels_last, num_points=num_points, gram_divisor=gram_divisor, opset=opset
+        )
+        if parity is None:
+            _quantize(fp32_sums, out_path, scans)
+            return "as-exported"
+        _quantize(channels_last, out_path, scans)
+        return "channels-last"
 
 
 def quantize_int8(
@@ -228,7 +255,14 @@ def quantize_int8(
             if sums_spec is not None:
                 # The point-sums graph is quantised the same way, so chunked int8 runs int8.
                 sums_temp = stack.enter_context(atomic_path(sums_path_for(target), suffix=".onnx"))
-                _quantize(fp32_path.with_name(sums_spec.file), sums_temp, scans)
+                sums_layout = quantize_point_sums(
+                    fp32_path.with_name(sums_spec.file),
+                    sums_temp,
+                    scans,
+                    num_points=meta.num_points,
+                    gram_divisor=sums_spec.gram_divisor,
+                    opset=meta.opset,
+                )
                 sums_name = sums_path_for(target).name
                 extra[POINT_SUMS_KEY] = {
                     **sums_spec.to_dict(),
@@ -236,6 +270,7 @@ def quantize_int8(
                     "sha256": file_sha256(sums_temp),
                     "parity_max_abs_error": None,
                 }
+                extra["int8_sums_layout"] = sums_layout
             int8_meta = dataclasses.replace(
                 meta,
                 precision="int8",

@@ -78,14 +78,20 @@ def test_int8_kept_with_recall_report(
     assert choice["recommended"] == report.recommended
     assert meta.extra["point_sums"]["file"] == "model.int8.sums.onnx"
     assert int8.point_chunked
-    # Each quantised Conv absorbs its Relu: one Quantize per layer input, no requantise pass
-    # (Dequantize + Quantize) between a Conv-output and a Relu-output range.
+    # Each quantised Conv absorbs its Relu: one Quantize per int8 layer input and one for the
+    # last output, no requantise pass (Dequantize + Quantize) between a Conv-output and a
+    # Relu-output range.
     import onnx
 
+    assert meta.extra["int8_sums_layout"] == "channels-last"
     for name in ("model.int8.onnx", "model.int8.sums.onnx"):
-        ops = [node.op_type for node in onnx.load(str(tmp_path / name)).graph.node]
+        graph = onnx.load(str(tmp_path / name)).graph
+        ops = [node.op_type for node in graph.node]
+        dequantised = {node.output[0] for node in graph.node if node.op_type == "DequantizeLinear"}
+        int8_convs = [n for n in graph.node if n.op_type == "Conv" and n.input[1] in dequantised]
+        assert len(int8_convs) == 4, name  # the first layer reads coordinates and stays fp32
         assert ops.count("Relu") <= 1, name  # only the fp32 first layer's
-        assert ops.count("QuantizeLinear") <= ops.count("Conv"), name
+        assert ops.count("QuantizeLinear") <= len(int8_convs) + 1, name
 
 
 def test_int8_refused_when_recall_drops(
