@@ -64,9 +64,16 @@ def test_shipped_int8_is_quantised_from_this_fp32_file_and_judged_on_other_scans
 @pytest.mark.skipif(not INT8_ONNX.is_file(), reason="no int8 model shipped")
 def test_shipped_int8_fuses_relu_into_the_quantised_convs() -> None:
     """Each quantised Conv feeds the next without a Relu (and its Dequantize + Quantize pass)
-    between them; only the first layer, kept fp32, has its own Relu."""
+    between them; only the first layer, kept fp32, has its own Relu. The sums graph is the
+    channels-last copy, whose first layer is a Gemm."""
     onnx = pytest.importorskip("onnx")
-    for name in ("default.int8.onnx", "default.int8.sums.onnx"):
-        ops = [node.op_type for node in onnx.load(str(ASSETS_DIR / name)).graph.node]
-        assert ops.count("Conv") == 5 and ops.count("Relu") == 1, name
+    for name, first_layer in (("default.int8.onnx", "Conv"), ("default.int8.sums.onnx", "Gemm")):
+        graph = onnx.load(str(ASSETS_DIR / name)).graph
+        ops = [node.op_type for node in graph.node]
+        dequantised = {node.output[0] for node in graph.node if node.op_type == "DequantizeLinear"}
+        int8_convs = [n for n in graph.node if n.op_type == "Conv" and n.input[1] in dequantised]
+        first = next(node for node in graph.node if node.op_type in ("Conv", "Gemm"))
+        assert len(int8_convs) == 4 and first.op_type == first_layer, name
+        assert first.input[1] not in dequantised, name  # the coordinates' layer stays fp32
+        assert ops.count("Relu") == 1, name
         assert ops.count("QuantizeLinear") == 5, name
