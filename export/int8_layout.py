@@ -16,28 +16,23 @@ aggregators :func:`read_sums_weights` returns ``None`` and the graph is quantise
 from __future__ import annotations
 
 import logging
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import torch
 from torch import nn
 
-from pnpgap_infer.contract import INPUT_NAME
-from pnpgap_infer.point_sums import POINT_SUMS_OUTPUT, finish_partials, plan_runs
 from pnpgap_infer.runtime import DEFAULT_PROVIDERS, build_session
 
-from .point_sums import SUMS_PARITY_TOLERANCE
+from .point_sums import SUMS_PARITY_TOLERANCE, chunked_descriptors, trace_sums_graph
 
 __all__ = ["ChannelsLastPointSums", "SumsWeights", "read_sums_weights", "write_channels_last_sums"]
 
 logger = logging.getLogger(__name__)
 
 _SEED = 2468
-_TRACE_SHAPE = (2, 128, 3)
 
 Array = npt.NDArray[np.float32]
 
@@ -150,19 +145,6 @@ class ChannelsLastPointSums(nn.Module):
         return torch.stack([mean_part, gram @ self.gram_weight], dim=1)
 
 
-def _descriptors(session: Any, scans: Array, run_points: int, gram_divisor: float | None) -> Array:
-    """Unit descriptors of ``scans`` evaluated in runs of ``run_points`` points."""
-    total: npt.NDArray[np.float64] | None = None
-    for b0, b1, p0, p1 in plan_runs(scans.shape[0], scans.shape[1], run_points):
-        (part,) = session.run([POINT_SUMS_OUTPUT], {INPUT_NAME: scans[b0:b1, p0:p1]})
-        if total is None:
-            total = np.zeros((scans.shape[0], *part.shape[1:]), dtype=np.float64)
-        total[b0:b1] += part
-    if total is None:
-        raise ValueError("no points to evaluate")
-    return finish_partials(total, scans.shape[1], gram_divisor)
-
-
 def channels_last_parity(
     sums_path: Path, channels_last_path: Path, *, num_points: int, gram_divisor: float | None
 ) -> float:
@@ -177,8 +159,8 @@ def channels_last_parity(
     worst = 0.0
     for batch, points, run_points in ((3, num_points, max(1, num_points // 3)), (2, 517, 200)):
         scans = (rng.standard_normal((batch, points, 3)) * 10.0).astype(np.float32)
-        expected = _descriptors(reference, scans, run_points, gram_divisor)
-        actual = _descriptors(rewritten, scans, run_points, gram_divisor)
+        expected = chunked_descriptors(reference, scans, run_points, gram_divisor)
+        actual = chunked_descriptors(rewritten, scans, run_points, gram_divisor)
         worst = max(worst, float(np.abs(actual - expected).max()))
     return worst
 
@@ -201,20 +183,7 @@ def write_channels_last_sums(
     if weights is None:
         logger.info("%s: not the GAP+PFI sums layout; quantised as exported", sums_path)
         return None
-    module = ChannelsLastPointSums(weights).eval()
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(
-            module,
-            (torch.randn(*_TRACE_SHAPE) * 10.0,),
-            str(out_path),
-            dynamo=False,
-            input_names=[INPUT_NAME],
-            output_names=[POINT_SUMS_OUTPUT],
-            dynamic_axes={INPUT_NAME: {0: "batch", 1: "points"}, POINT_SUMS_OUTPUT: {0: "batch"}},
-            opset_version=opset,
-            do_constant_folding=True,
-        )
+    trace_sums_graph(ChannelsLastPointSums(weights).eval(), out_path, opset)
     parity = channels_last_parity(
         sums_path, out_path, num_points=num_points, gram_divisor=gram_divisor
     )

@@ -11,8 +11,10 @@ from __future__ import annotations
 import logging
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import torch
 from pnpgap.training.models.aggregators import GAP, GAPPFI, PFI
 from torch import nn
@@ -31,7 +33,14 @@ from pnpgap_infer.point_sums import (
 )
 from pnpgap_infer.runtime import DEFAULT_PROVIDERS, build_session
 
-__all__ = ["SUMS_PARITY_TOLERANCE", "PointSumsModule", "export_point_sums", "point_sums_parity"]
+__all__ = [
+    "SUMS_PARITY_TOLERANCE",
+    "PointSumsModule",
+    "chunked_descriptors",
+    "export_point_sums",
+    "point_sums_parity",
+    "trace_sums_graph",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -111,13 +120,45 @@ def point_sums_parity(
     for batch, points, run_points in cases:
         scans = (rng.standard_normal((batch, points, 3)) * 10.0).astype(np.float32)
         (expected,) = one_shot.run([OUTPUT_NAME], {INPUT_NAME: scans})
-        total = np.zeros((batch, 2, expected.shape[1]), dtype=np.float64)
-        for b0, b1, p0, p1 in plan_runs(batch, points, run_points):
-            (part,) = sums.run([POINT_SUMS_OUTPUT], {INPUT_NAME: scans[b0:b1, p0:p1]})
-            total[b0:b1] += part
-        actual = finish_partials(total, points, gram_divisor)
+        actual = chunked_descriptors(sums, scans, run_points, gram_divisor)
         worst = max(worst, float(np.abs(actual - expected).max()))
     return worst
+
+
+def chunked_descriptors(
+    sums_session: Any,
+    scans: npt.NDArray[np.float32],
+    run_points: int,
+    gram_divisor: float | None,
+) -> npt.NDArray[np.float32]:
+    """Unit descriptors of ``scans`` (B, N, 3) from a sums-graph session, in runs of
+    ``run_points`` points (the runtime's loop, without its thread pool)."""
+    total: npt.NDArray[np.float64] | None = None
+    for b0, b1, p0, p1 in plan_runs(scans.shape[0], scans.shape[1], run_points):
+        (part,) = sums_session.run([POINT_SUMS_OUTPUT], {INPUT_NAME: scans[b0:b1, p0:p1]})
+        if total is None:
+            total = np.zeros((scans.shape[0], *part.shape[1:]), dtype=np.float64)
+        total[b0:b1] += part
+    if total is None:
+        raise ValueError("no points to evaluate")
+    return finish_partials(total, scans.shape[1], gram_divisor)
+
+
+def trace_sums_graph(module: nn.Module, path: Path, opset: int) -> None:
+    """Write ``module`` (points (B, n, 3) -> partial (B, 2, D)) as ONNX with dynamic B and n."""
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            module,
+            (torch.randn(*_TRACE_SHAPE) * 10.0,),
+            str(path),
+            dynamo=False,
+            input_names=[INPUT_NAME],
+            output_names=[POINT_SUMS_OUTPUT],
+            dynamic_axes={INPUT_NAME: {0: "batch", 1: "points"}, POINT_SUMS_OUTPUT: {0: "batch"}},
+            opset_version=opset,
+            do_constant_folding=True,
+        )
 
 
 def export_point_sums(
@@ -144,22 +185,7 @@ def export_point_sums(
     divisor = getattr(aggregator, "gram_divisor", None)
     target = sums_path_for(final_model_path or model_path)
     with atomic_path(target, suffix=".onnx") as temp:
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            torch.onnx.export(
-                module,
-                (torch.randn(*_TRACE_SHAPE) * 10.0,),
-                str(temp),
-                dynamo=False,
-                input_names=[INPUT_NAME],
-                output_names=[POINT_SUMS_OUTPUT],
-                dynamic_axes={
-                    INPUT_NAME: {0: "batch", 1: "points"},
-                    POINT_SUMS_OUTPUT: {0: "batch"},
-                },
-                opset_version=opset,
-                do_constant_folding=True,
-            )
+        trace_sums_graph(module, temp, opset)
         parity = point_sums_parity(
             model_path, temp, num_points=num_points, gram_divisor=divisor, chunk_points=chunk_points
         )
