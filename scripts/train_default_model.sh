@@ -31,6 +31,14 @@ if [[ ! -f "$OUT/noslc/last.pt" && -f "$HERE/../training/checkpoints/default_v2/
   mkdir -p "$OUT/noslc" && cp "$HERE/../training/checkpoints/default_v2/noslc/"{last.pt,metrics.csv} "$OUT/noslc/"
 fi
 pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --no-slc --out "$OUT/noslc" $(resume_flag "$OUT/noslc")
+# The same recipe from scratch at 4,096 training points (the study's one gain beyond the noise),
+# continued from the committed checkpoint when OUT has none: default_v2/noslc4096/last.pt.
+if [[ ! -f "$OUT/noslc4096/last.pt" && -f "$HERE/../training/checkpoints/default_v2/noslc4096/last.pt" ]]; then
+  mkdir -p "$OUT/noslc4096"
+  cp "$HERE/../training/checkpoints/default_v2/noslc4096/"{last.pt,metrics.csv} "$OUT/noslc4096/"
+fi
+pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --no-slc --set data.num_points=4096 \
+    --out "$OUT/noslc4096" $(resume_flag "$OUT/noslc4096")
 pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --set data.segment_labels=shared --out "$OUT/slc" \
     $(resume_flag "$OUT/slc")
 python "$HERE/untrained_checkpoint.py" "$OUT/untrained/best.pt" --num-points 2048
@@ -38,6 +46,7 @@ python "$HERE/untrained_checkpoint.py" "$OUT/untrained/best.pt" --num-points 204
 for run in noslc slc untrained; do
   pnpgap export "$OUT/$run/best.pt" -o "$OUT/$run/$run.onnx"
 done
+pnpgap export "$OUT/noslc4096/best.pt" -o "$OUT/noslc4096/noslc4096_10k.onnx" --num-points 10000
 # int8 variant: kept only if its Recall@1 on a validation field is within 1 point of fp32.
 pnpgap export "$OUT/noslc/best.pt" -o "$OUT/noslc/noslc.int8.onnx" --precision int8 \
     --held-out "$OUT/val/orchard-s500-r" || echo "int8 refused (recall dropped by more than 1 point)"
