@@ -32,10 +32,11 @@ if [[ ! -f "$OUT/noslc/last.pt" && -f "$HERE/../training/checkpoints/default_v2/
 fi
 pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --no-slc --out "$OUT/noslc" $(resume_flag "$OUT/noslc")
 # The same recipe from scratch at 4,096 training points (the study's one gain beyond the noise),
-# continued from the committed checkpoint when OUT has none: default_v2/noslc4096/last.pt.
+# taken from the committed run when OUT has none (default_v2/noslc4096: it stopped early at
+# epoch 75, best validation R@1 0.447 at epoch 35, so resuming it ends at once).
 if [[ ! -f "$OUT/noslc4096/last.pt" && -f "$HERE/../training/checkpoints/default_v2/noslc4096/last.pt" ]]; then
   mkdir -p "$OUT/noslc4096"
-  cp "$HERE/../training/checkpoints/default_v2/noslc4096/"{last.pt,metrics.csv} "$OUT/noslc4096/"
+  cp "$HERE/../training/checkpoints/default_v2/noslc4096/"{last.pt,best.pt,metrics.csv} "$OUT/noslc4096/"
 fi
 pnpgap train "${COMMON[@]}" "${TRAIN[@]}" --no-slc --set data.num_points=4096 \
     --out "$OUT/noslc4096" $(resume_flag "$OUT/noslc4096")
