@@ -35,7 +35,9 @@ if compgen -G ".whl/*.whl" >/dev/null; then
     export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH}
 fi
 if ! python3 -c "import pnpgap_infer, pnpgap.training" 2>/dev/null; then
-    python3 -m pip install -q --no-index --no-deps --no-build-isolation -e . >/dev/null
+    # Into a folder of its own: the image's site-packages may be read-only.
+    python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /tmp/pnpgap-site .
+    export PYTHONPATH=/tmp/pnpgap-site${PYTHONPATH:+:$PYTHONPATH}
 fi
 if [[ -n "$RESUME" && -f "$RESUME/compared_folds.tgz" ]]; then
     tar -xzf "$RESUME/compared_folds.tgz"
