@@ -24,9 +24,11 @@ import numpy.typing as npt
 import torch
 from torch import nn
 
+from pnpgap_infer.point_sums import POINT_SUMS_OUTPUT
 from pnpgap_infer.runtime import DEFAULT_PROVIDERS, build_session
 
-from .point_sums import SUMS_PARITY_TOLERANCE, chunked_descriptors, trace_sums_graph
+from .point_sums import SUMS_PARITY_TOLERANCE, chunked_descriptors
+from .tracing import trace_points_graph
 
 __all__ = ["ChannelsLastPointSums", "SumsWeights", "read_sums_weights", "write_channels_last_sums"]
 
@@ -183,7 +185,9 @@ def write_channels_last_sums(
     if weights is None:
         logger.info("%s: not the GAP+PFI sums layout; quantised as exported", sums_path)
         return None
-    trace_sums_graph(ChannelsLastPointSums(weights).eval(), out_path, opset)
+    trace_points_graph(
+        ChannelsLastPointSums(weights).eval(), out_path, opset, output_name=POINT_SUMS_OUTPUT
+    )
     parity = channels_last_parity(
         sums_path, out_path, num_points=num_points, gram_divisor=gram_divisor
     )

@@ -21,7 +21,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import logging
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -40,6 +39,7 @@ from pnpgap_infer.meta import ModelMeta, file_sha256, write_model_meta
 from pnpgap_infer.point_sums import POINT_SUMS_KEY
 
 from .point_sums import export_point_sums
+from .tracing import TRACE_SHAPE, trace_points_graph
 from .verify import PARITY_TOLERANCE, verify_export
 
 __all__ = [
@@ -54,8 +54,6 @@ logger = logging.getLogger(__name__)
 
 EXPORTER = "torchscript"
 EXPORT_PRECISIONS = ("fp32",)
-_TRACE_POINTS = 128
-_TRACE_BATCH = 2
 
 
 def _folded_linear(linear: nn.Linear, norm: nn.BatchNorm1d) -> nn.Linear:
@@ -176,24 +174,6 @@ def prepare_for_export(descriptor: nn.Module) -> tuple[nn.Module, dict[str, Any]
     return folded, facts
 
 
-def _trace_to_onnx(module: nn.Module, path: Path, opset: int) -> None:
-    example = torch.randn(_TRACE_BATCH, _TRACE_POINTS, 3) * 10.0
-    with torch.no_grad(), warnings.catch_warnings():
-        # The TorchScript exporter is deprecated in favour of dynamo; we pin it on purpose.
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(
-            module,
-            (example,),
-            str(path),
-            dynamo=False,
-            input_names=[INPUT_NAME],
-            output_names=[OUTPUT_NAME],
-            dynamic_axes={INPUT_NAME: {0: "batch", 1: "points"}, OUTPUT_NAME: {0: "batch"}},
-            opset_version=opset,
-            do_constant_folding=True,
-        )
-
-
 def _finish_graph(path: Path, descriptor_dim: int, facts: dict[str, Any]) -> None:
     """Pin the output's descriptor axis, add metadata, check the one-input/one-output contract."""
     import onnx
@@ -228,7 +208,7 @@ def _has_point_sums(module: nn.Module) -> bool:
 
 def _descriptor_dim(descriptor: nn.Module, num_points: int) -> int:
     with torch.no_grad():
-        return int(descriptor(torch.randn(1, min(num_points, _TRACE_POINTS), 3)).shape[-1])
+        return int(descriptor(torch.randn(1, min(num_points, TRACE_SHAPE[1]), 3)).shape[-1])
 
 
 def export_descriptor(
@@ -282,7 +262,7 @@ def export_descriptor(
     descriptor_dim = _descriptor_dim(reference, preprocess.num_points)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_path, suffix=".onnx") as temp_path:
-        _trace_to_onnx(module, temp_path, opset)
+        trace_points_graph(module, temp_path, opset, output_name=OUTPUT_NAME)
         _finish_graph(temp_path, descriptor_dim, facts)
         parity = verify_export(reference, temp_path, num_points=preprocess.num_points)
         if point_sums and _has_point_sums(module):

@@ -9,7 +9,6 @@ more fails the export.
 from __future__ import annotations
 
 import logging
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -33,20 +32,20 @@ from pnpgap_infer.point_sums import (
 )
 from pnpgap_infer.runtime import DEFAULT_PROVIDERS, build_session
 
+from .tracing import trace_points_graph
+
 __all__ = [
     "SUMS_PARITY_TOLERANCE",
     "PointSumsModule",
     "chunked_descriptors",
     "export_point_sums",
     "point_sums_parity",
-    "trace_sums_graph",
 ]
 
 logger = logging.getLogger(__name__)
 
 SUMS_PARITY_TOLERANCE = 1e-5
 _SEED = 4321
-_TRACE_SHAPE = (2, 128, 3)
 
 
 class PointSumsModule(nn.Module):
@@ -144,23 +143,6 @@ def chunked_descriptors(
     return finish_partials(total, scans.shape[1], gram_divisor)
 
 
-def trace_sums_graph(module: nn.Module, path: Path, opset: int) -> None:
-    """Write ``module`` (points (B, n, 3) -> partial (B, 2, D)) as ONNX with dynamic B and n."""
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(
-            module,
-            (torch.randn(*_TRACE_SHAPE) * 10.0,),
-            str(path),
-            dynamo=False,
-            input_names=[INPUT_NAME],
-            output_names=[POINT_SUMS_OUTPUT],
-            dynamic_axes={INPUT_NAME: {0: "batch", 1: "points"}, POINT_SUMS_OUTPUT: {0: "batch"}},
-            opset_version=opset,
-            do_constant_folding=True,
-        )
-
-
 def export_point_sums(
     mlp: nn.Module,
     aggregator: nn.Module,
@@ -185,7 +167,7 @@ def export_point_sums(
     divisor = getattr(aggregator, "gram_divisor", None)
     target = sums_path_for(final_model_path or model_path)
     with atomic_path(target, suffix=".onnx") as temp:
-        trace_sums_graph(module, temp, opset)
+        trace_points_graph(module, temp, opset, output_name=POINT_SUMS_OUTPUT)
         parity = point_sums_parity(
             model_path, temp, num_points=num_points, gram_divisor=divisor, chunk_points=chunk_points
         )
